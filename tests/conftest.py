@@ -1,0 +1,78 @@
+"""Shared fixtures: where the real Push-T data is, and the smoke switch.
+
+Real-data tests find the demonstrations through ``DP_TUTORIAL_DATA`` (a folder holding
+``pusht_cchi_v7_replay.zarr`` and/or ``pusht_cchi_v7_replay.zarr.zip``, or a store path).
+Unset: those tests skip, saying why. Set but missing: they fail, because CI asked for them.
+"""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+STORE_NAME = "pusht_cchi_v7_replay.zarr"
+
+
+def _data_root() -> Path | None:
+    value = os.environ.get("DP_TUTORIAL_DATA")
+    if not value:
+        return None
+    path = Path(value).expanduser().resolve()
+    if path.name.startswith(STORE_NAME):  # the store itself was named
+        path = path.parent
+    return path
+
+
+@pytest.fixture(scope="session")
+def data_root() -> Path:
+    root = _data_root()
+    if root is None:
+        pytest.skip("DP_TUTORIAL_DATA is unset: real Push-T data tests need it (see data/README.md)")
+    if not ((root / STORE_NAME).is_dir() or (root / f"{STORE_NAME}.zip").is_file()):
+        pytest.fail(
+            f"DP_TUTORIAL_DATA={os.environ['DP_TUTORIAL_DATA']!r} holds neither {STORE_NAME}/ "
+            f"nor {STORE_NAME}.zip"
+        )
+    return root
+
+
+@pytest.fixture(scope="session")
+def zarr_dir(data_root: Path) -> Path:
+    """The directory form of the store (what pusht.zip unpacks to)."""
+    path = data_root / STORE_NAME
+    if not path.is_dir():
+        pytest.fail(f"expected the directory store {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def zarr_zip(data_root: Path) -> Path:
+    """The zip form of the store (what the Colab downloads)."""
+    path = data_root / f"{STORE_NAME}.zip"
+    if not path.is_file():
+        pytest.fail(f"expected the zip store {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def pusht_arrays(zarr_dir: Path) -> dict[str, np.ndarray]:
+    """Everything but the images, read once per session straight with zarr (no project code)."""
+    import zarr
+
+    root = zarr.open_group(str(zarr_dir), mode="r")
+    return {
+        "episode_ends": np.asarray(root["meta/episode_ends"][:]),
+        "state": np.asarray(root["data/state"][:]),
+        "action": np.asarray(root["data/action"][:]),
+        "keypoint": np.asarray(root["data/keypoint"][:]),
+        "n_contacts": np.asarray(root["data/n_contacts"][:]),
+    }
+
+
+@pytest.fixture(scope="session")
+def pusht_img(zarr_dir: Path):
+    """The lazily read ``data/img`` array (float32 0..255, 2.8 GB if read whole: slice it)."""
+    import zarr
+
+    return zarr.open_group(str(zarr_dir), mode="r")["data/img"]
