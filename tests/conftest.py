@@ -28,7 +28,7 @@ def _data_root() -> Path | None:
 def data_root() -> Path:
     root = _data_root()
     if root is None:
-        pytest.skip("DP_TUTORIAL_DATA is unset: real Push-T data tests need it (see data/README.md)")
+        pytest.skip("DP_TUTORIAL_DATA is unset: real Push-T data tests need it (data/README.md)")
     if not ((root / STORE_NAME).is_dir() or (root / f"{STORE_NAME}.zip").is_file()):
         pytest.fail(
             f"DP_TUTORIAL_DATA={os.environ['DP_TUTORIAL_DATA']!r} holds neither {STORE_NAME}/ "

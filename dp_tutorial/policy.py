@@ -1,0 +1,468 @@
+"""DiffusionPolicy: the observation encoder, the noise-prediction UNet and the diffusers noise
+schedule put together (Chi et al., 2023, Sec. 3 and 4: the CNN-based policy).
+
+Reading order: `PolicyConfig` (every size and why), the helpers that turn raw observations into a
+condition vector, then `DiffusionPolicy` with its three jobs -- `compute_loss` for training,
+`predict_action` for acting, `save`/`load` for checkpoints -- and last the loader for the
+published Colab weights.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+
+from dp_tutorial.dataset import normalize_data, unnormalize_data
+from dp_tutorial.unet import ConditionalUnet1D
+from dp_tutorial.vision import ImageEncoder
+
+OBS_TYPES = ("state", "keypoints", "image")
+LOW_DIM_SIZES = {"state": 5, "keypoints": 20}  # env/dataset observation widths
+SAMPLERS = ("ddim", "ddpm")
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class PolicyConfig:
+    """Everything that fixes a policy's architecture and sampling; saved in every checkpoint."""
+
+    obs_type: str = "keypoints"  # "state" (5), "keypoints" (20) or "image" (image + agent_pos)
+    obs_horizon: int = 2  # To: two frames give velocity without a recurrent state
+    action_horizon: int = 8  # Ta: actions executed before re-planning (paper: 8 for Push-T)
+    pred_horizon: int = 16  # T: predicted actions; longer than Ta for temporal consistency
+    action_dim: int = 2  # the agent's (x, y) target
+    down_dims: tuple[int, ...] = (256, 512, 1024)  # the paper's UNet widths (80M parameters)
+    diffusion_step_embed_dim: int = 256  # sinusoidal timestep embedding width (paper)
+    kernel_size: int = 5  # temporal receptive field of each conv (paper)
+    n_groups: int = 8  # GroupNorm groups (paper)
+    num_train_timesteps: int = 100  # DDPM steps in training (paper: 100)
+    num_inference_steps: int = 10  # DDIM steps when acting: 10x fewer network calls than DDPM
+    sampler: str = "ddim"  # "ddim" (deterministic, few steps) or "ddpm" (stochastic, all steps)
+    # Image policies only.
+    vision_backbone: str = "resnet18"  # the paper's trunk
+    vision_pool: str = "avg"  # "avg" matches the Colab weights; "spatial_softmax" the paper
+    num_keypoints: int = 32  # spatial-softmax keypoints (paper's robomimic default)
+    crop_shape: tuple[int, int] | None = None  # e.g. (84, 84): random crop in train, centre in eval
+    image_shape: tuple[int, int, int] = (3, 96, 96)  # (C, H, W) of env and dataset frames
+    image_scale: float = 1.0  # images reach the encoder as [0, 1] * image_scale
+
+    def __post_init__(self):
+        self.down_dims = tuple(int(d) for d in self.down_dims)
+        self.image_shape = tuple(int(s) for s in self.image_shape)
+        if self.crop_shape is not None:
+            self.crop_shape = tuple(int(s) for s in self.crop_shape)
+        if self.obs_type not in OBS_TYPES:
+            raise ValueError(f"obs_type={self.obs_type!r}; expected one of {OBS_TYPES}")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"sampler={self.sampler!r}; expected one of {SAMPLERS}")
+        if min(self.obs_horizon, self.action_horizon, self.pred_horizon) < 1:
+            raise ValueError(
+                f"horizons must be >= 1, got obs_horizon={self.obs_horizon}, "
+                f"action_horizon={self.action_horizon}, pred_horizon={self.pred_horizon}"
+            )
+        if self.obs_horizon - 1 + self.action_horizon > self.pred_horizon:
+            raise ValueError(
+                f"the executed chunk [obs_horizon-1, obs_horizon-1+action_horizon) = "
+                f"[{self.obs_horizon - 1}, {self.obs_horizon - 1 + self.action_horizon}) must fit "
+                f"in pred_horizon={self.pred_horizon}"
+            )
+        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+            raise ValueError(
+                f"num_inference_steps={self.num_inference_steps} must be in "
+                f"[1, num_train_timesteps={self.num_train_timesteps}]"
+            )
+
+    @property
+    def obs_feature_dim(self) -> int:
+        """Width of one frame's features (image features are found by the encoder's dry run)."""
+        return LOW_DIM_SIZES.get(self.obs_type, -1)
+
+    def to_dict(self) -> dict[str, Any]:
+        fields = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in fields.items()}
+
+
+# -----------------------------------------------------------------------------------------------
+# Observations: raw env/dataset arrays -> checked tensors.
+
+
+def _as_tensor(x, device: torch.device) -> torch.Tensor:
+    if isinstance(x, np.ndarray):
+        x = torch.from_numpy(np.ascontiguousarray(x))
+    if not isinstance(x, torch.Tensor):
+        x = torch.as_tensor(np.asarray(x))
+    return x.to(device=device, dtype=torch.float32)
+
+
+def _check_shape(name: str, x: torch.Tensor, expected: tuple[int, ...]) -> None:
+    """``expected`` has -1 for the batch; raise naming the bad shape and the expected one."""
+    same_rank = x.ndim == len(expected)
+    if not same_rank or any(e not in (-1, s) for e, s in zip(expected, x.shape, strict=True)):
+        want = "(" + ", ".join("B" if e == -1 else str(e) for e in expected) + ")"
+        raise ValueError(f"observation {name!r} has shape {tuple(x.shape)}; expected {want}")
+
+
+def _stats_to_arrays(stats: dict) -> dict[str, dict[str, np.ndarray]]:
+    """Accept stats as arrays, lists or tensors; keep them as plain float32 numpy arrays."""
+    return {
+        key: {k: torch.as_tensor(v).cpu().numpy().astype(np.float32) for k, v in pair.items()}
+        for key, pair in stats.items()
+    }
+
+
+# -----------------------------------------------------------------------------------------------
+# The policy.
+
+
+class DiffusionPolicy(nn.Module):
+    """Observation encoder + ConditionalUnet1D + DDPM/DDIM schedules, with its normalization stats.
+
+    ``stats`` holds the dataset's min/max per key: ``{"obs"|"agent_pos": .., "action": ..}``, each
+    ``{"min": (D,), "max": (D,)}``.
+    """
+
+    def __init__(self, config: PolicyConfig, stats: dict):
+        super().__init__()
+        self.config = config
+        self.stats = _stats_to_arrays(stats)
+        needed = ("agent_pos", "action") if config.obs_type == "image" else ("obs", "action")
+        missing = [k for k in needed if k not in self.stats]
+        if missing:
+            raise ValueError(
+                f"stats for obs_type={config.obs_type!r} lack {missing}; got {sorted(self.stats)}"
+            )
+
+        if config.obs_type == "image":
+            self.obs_encoder = ImageEncoder(
+                name=config.vision_backbone,
+                pool=config.vision_pool,
+                num_keypoints=config.num_keypoints,
+                crop_shape=config.crop_shape,
+                input_shape=config.image_shape,
+            )
+            feature_dim = self.obs_encoder.out_dim + 2  # image features + agent (x, y)
+        else:
+            self.obs_encoder = None
+            feature_dim = config.obs_feature_dim
+        self.noise_pred_net = ConditionalUnet1D(
+            input_dim=config.action_dim,
+            global_cond_dim=config.obs_horizon * feature_dim,
+            diffusion_step_embed_dim=config.diffusion_step_embed_dim,
+            down_dims=config.down_dims,
+            kernel_size=config.kernel_size,
+            n_groups=config.n_groups,
+        )
+        # squaredcos_cap_v2 keeps more signal at high noise than a linear schedule (Nichol &
+        # Dhariwal); clip_sample bounds each x0 estimate to the normalized action range [-1, 1].
+        self.noise_scheduler = DDPMScheduler(
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule="squaredcos_cap_v2",
+            clip_sample=True,
+            prediction_type="epsilon",
+        )
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    # --- observations -> condition ------------------------------------------------------------
+
+    def normalize_obs(self, obs) -> dict[str, torch.Tensor]:
+        """Raw observations ``(B, To, ...)`` in env units -> normalized, shape-checked inputs."""
+        cfg, device = self.config, self.device
+        if not isinstance(obs, dict):
+            obs = {"obs": obs}
+        if cfg.obs_type == "image":
+            missing = [k for k in ("image", "agent_pos") if k not in obs]
+            if missing:
+                raise ValueError(f"image observations need keys {missing}; got {sorted(obs)}")
+            image = _as_tensor(obs["image"], device)
+            agent_pos = _as_tensor(obs["agent_pos"], device)
+            _check_shape("image", image, (-1, cfg.obs_horizon, *cfg.image_shape))
+            _check_shape("agent_pos", agent_pos, (-1, cfg.obs_horizon, 2))
+            return {"image": image, "agent_pos": normalize_data(agent_pos, self.stats["agent_pos"])}
+        if "obs" not in obs:
+            raise ValueError(f"{cfg.obs_type} observations need key 'obs'; got {sorted(obs)}")
+        low_dim = _as_tensor(obs["obs"], device)
+        _check_shape("obs", low_dim, (-1, cfg.obs_horizon, cfg.obs_feature_dim))
+        return {"obs": normalize_data(low_dim, self.stats["obs"])}
+
+    def encode_obs(self, nobs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Normalized observations -> global condition (B, To * D_feature)."""
+        if self.config.obs_type != "image":
+            return nobs["obs"].flatten(start_dim=1)  # (B, To, D) -> (B, To*D)
+        image = nobs["image"]
+        batch, horizon = image.shape[:2]
+        features = self.obs_encoder(image.flatten(0, 1) * self.config.image_scale)  # (B*To, F)
+        features = features.reshape(batch, horizon, -1)  # (B, To, F)
+        features = torch.cat([features, nobs["agent_pos"]], dim=-1)  # (B, To, F+2)
+        return features.flatten(start_dim=1)  # (B, To*(F+2))
+
+    # --- training -----------------------------------------------------------------------------
+
+    def compute_loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Noise-prediction MSE on a dataset batch (already normalized, as the Datasets give it).
+
+        batch: ``action (B, T, 2)`` and ``obs (B, To, D)`` or ``image (B, To, 3, H, W)`` +
+        ``agent_pos (B, To, 2)``. Returns a scalar.
+        """
+        device = self.device
+        action = batch["action"].to(device, non_blocking=True)
+        nobs = {k: batch[k].to(device, non_blocking=True) for k in ("obs", "image", "agent_pos")
+                if k in batch}
+        nobs = {k: v[:, : self.config.obs_horizon] for k, v in nobs.items()}  # only To frames
+        global_cond = self.encode_obs(nobs)
+        noise = torch.randn(action.shape, device=device)
+        timesteps = torch.randint(
+            0, self.noise_scheduler.config.num_train_timesteps, (action.shape[0],), device=device
+        )
+        noisy_action = self.noise_scheduler.add_noise(action, noise, timesteps)  # forward process
+        noise_pred = self.noise_pred_net(noisy_action, timesteps, global_cond=global_cond)
+        return F.mse_loss(noise_pred, noise)
+
+    # --- acting -------------------------------------------------------------------------------
+
+    def make_sampler(self, num_inference_steps: int | None = None, sampler: str | None = None):
+        """A diffusers scheduler set to ``num_inference_steps`` (DDIM) or all steps (DDPM)."""
+        sampler = sampler or self.config.sampler
+        if sampler not in SAMPLERS:
+            raise ValueError(f"sampler={sampler!r}; expected one of {SAMPLERS}")
+        train_steps = self.noise_scheduler.config.num_train_timesteps
+        if sampler == "ddpm":
+            scheduler = DDPMScheduler.from_config(self.noise_scheduler.config)
+            steps = train_steps if num_inference_steps is None else num_inference_steps
+        else:
+            # Same betas; set_alpha_to_one makes the last step return the clean sample.
+            scheduler = DDIMScheduler.from_config(
+                self.noise_scheduler.config, set_alpha_to_one=True
+            )
+            steps = num_inference_steps or self.config.num_inference_steps
+        if not 1 <= steps <= train_steps:
+            raise ValueError(f"num_inference_steps={steps}; expected 1..{train_steps}")
+        scheduler.set_timesteps(steps)
+        return scheduler
+
+    @torch.inference_mode()
+    def predict_action(
+        self,
+        obs,
+        num_inference_steps: int | None = None,
+        sampler: str | None = None,
+        generator: torch.Generator | None = None,
+        return_trajectory: bool = False,
+    ) -> dict[str, torch.Tensor]:
+        """Denoise an action sequence for each observation history.
+
+        obs: raw env observations stacked over the last ``To`` steps: ``(B, To, 5|20)`` (or
+        ``{"obs": ...}``) for low-dim policies; ``{"image": (B, To, 3, 96, 96) in [0, 1],
+        "agent_pos": (B, To, 2)}`` for image policies.
+        Returns ``action_pred (B, T, 2)`` and the executed chunk ``action (B, Ta, 2)``, both in
+        env units; with ``return_trajectory`` also ``trajectory (K+1, B, T, 2)``, each denoising
+        step's (unnormalized) sample, for plotting.
+        """
+        cfg = self.config
+        nobs = self.normalize_obs(obs)
+        global_cond = self.encode_obs(nobs)  # once per chunk, reused by every denoising step
+        scheduler = self.make_sampler(num_inference_steps, sampler)
+        batch = global_cond.shape[0]
+        sample = torch.randn(
+            (batch, cfg.pred_horizon, cfg.action_dim), device=self.device, generator=generator
+        )
+        trajectory = [sample] if return_trajectory else None
+        for t in scheduler.timesteps:
+            noise_pred = self.noise_pred_net(sample, t, global_cond=global_cond)
+            sample = scheduler.step(noise_pred, t, sample, generator=generator).prev_sample
+            if return_trajectory:
+                trajectory.append(sample)
+        action_pred = unnormalize_data(sample, self.stats["action"])
+        start = cfg.obs_horizon - 1  # the current step: the window starts To-1 steps in the past
+        out = {
+            "action_pred": action_pred,
+            "action": action_pred[:, start : start + cfg.action_horizon],  # (B, Ta, 2)
+        }
+        if return_trajectory:
+            stacked = torch.stack(trajectory)  # (K+1, B, T, 2)
+            out["trajectory"] = unnormalize_data(stacked, self.stats["action"])
+        return out
+
+    # --- checkpoints --------------------------------------------------------------------------
+
+    def stats_to_lists(self) -> dict[str, dict[str, list[float]]]:
+        return {k: {n: v.tolist() for n, v in s.items()} for k, s in self.stats.items()}
+
+    def save(self, path: str | os.PathLike, ema_model: nn.Module | None = None, **extra) -> Path:
+        """Write one checkpoint atomically: weights (raw, and EMA if given), stats, config and
+        whatever training state ``extra`` holds (optimizer, lr_scheduler, ema, epoch, step, rng).
+        Only tensors and plain Python values go in, so ``torch.load(weights_only=True)`` reads it.
+        """
+        payload = {
+            "format": CHECKPOINT_FORMAT,
+            "config": self.config.to_dict(),
+            "stats": self.stats_to_lists(),
+            "model": self.state_dict(),
+            "ema_model": ema_model.state_dict() if ema_model is not None else None,
+            **extra,
+        }
+        return atomic_torch_save(payload, path)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike,
+        use_ema: bool = True,
+        map_location="cpu",
+        expected: PolicyConfig | None = None,
+    ) -> DiffusionPolicy:
+        """Rebuild a policy from :meth:`save`'s file (EMA weights by default, if present).
+
+        With ``expected``, a checkpoint of another observation type or architecture is refused
+        with an error naming every mismatching field.
+        """
+        checkpoint = read_checkpoint(path, map_location)
+        if expected is not None:
+            check_compatible(checkpoint, expected)
+        policy = cls(PolicyConfig(**checkpoint["config"]), checkpoint["stats"])
+        weights = checkpoint["ema_model"] if use_ema and checkpoint["ema_model"] else None
+        policy.load_state_dict(weights or checkpoint["model"])
+        return policy.eval()
+
+
+def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
+    """Load a checkpoint safely (no code runs) and check it is one of ours."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(checkpoint, dict) or "config" not in checkpoint or "model" not in checkpoint:
+        raise ValueError(
+            f"{path} is not a dp_tutorial checkpoint (expected keys 'config', 'model', 'stats'); "
+            "for the Colab's published weights use load_colab_policy()"
+        )
+    return checkpoint
+
+
+def check_compatible(checkpoint: dict, config: PolicyConfig) -> None:
+    """Raise naming every field where a checkpoint's config differs from ``config``."""
+    saved = checkpoint["config"]
+    wanted = config.to_dict()
+    diffs = [f"{k}: checkpoint {saved.get(k)!r} vs requested {v!r}"
+             for k, v in wanted.items() if saved.get(k) != v]
+    if diffs:
+        raise ValueError("checkpoint does not match the requested policy: " + "; ".join(diffs))
+
+
+def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
+    """torch.save to a temporary file beside ``path``, then rename: never a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def ema_copy(policy: DiffusionPolicy) -> DiffusionPolicy:
+    """A frozen copy whose weights the EMA writes into (for evaluation and checkpoints)."""
+    clone = copy.deepcopy(policy)
+    clone.requires_grad_(False)
+    return clone.eval()
+
+
+# -----------------------------------------------------------------------------------------------
+# The Colab's published weights.
+
+COLAB_WEIGHTS = {
+    # obs_type: (file name, Google Drive id)
+    "image": ("pusht_vision_100ep.ckpt", "1XKpfNSlwYMGaF5CncoFaLKCDTWoLAHf1"),
+    "state": ("pusht_state_100ep.ckpt", "1mHDr_DEZSdiGo9yecL50BBQYzR8Fjhl_"),
+}
+
+
+def colab_state_dict_to_policy(state_dict: dict[str, torch.Tensor], obs_type: str) -> dict:
+    """Rename a Colab state dict to this policy's parameter names.
+
+    image: ``vision_encoder.*`` -> ``obs_encoder.backbone.*``, ``noise_pred_net.*`` unchanged;
+    state: the bare UNet dict -> ``noise_pred_net.*``.
+    """
+    if obs_type == "state":
+        return {f"noise_pred_net.{k}": v for k, v in state_dict.items()}
+    renamed = {}
+    for key, value in state_dict.items():
+        if key.startswith("vision_encoder."):
+            renamed["obs_encoder.backbone." + key[len("vision_encoder."):]] = value
+        elif key.startswith("noise_pred_net."):
+            renamed[key] = value
+        else:
+            raise ValueError(
+                f"unexpected key {key!r} in a Colab image checkpoint; expected 'vision_encoder.*' "
+                "or 'noise_pred_net.*'"
+            )
+    return renamed
+
+
+def download_colab_weights(obs_type: str, folder: str | os.PathLike) -> Path:
+    """Fetch the Colab's ``.ckpt`` for ``obs_type`` into ``folder`` with gdown (atomic)."""
+    name, file_id = COLAB_WEIGHTS[obs_type]
+    target = Path(folder) / name
+    if target.is_file():
+        return target
+    try:
+        import gdown
+    except ImportError as err:  # pragma: no cover - gdown is a dependency
+        raise ImportError("downloading the Colab weights needs gdown: pip install gdown") from err
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{name}.part")
+    try:
+        result = gdown.download(id=file_id, output=str(tmp), quiet=False)
+    except Exception as err:
+        tmp.unlink(missing_ok=True)
+        raise OSError(
+            f"could not download {name} (Google Drive id {file_id}): {err}. Put the file at "
+            f"{target} by hand."
+        ) from err
+    if result is None or not tmp.is_file():
+        tmp.unlink(missing_ok=True)
+        raise OSError(f"gdown could not fetch {name}; put the file at {target} by hand")
+    os.replace(tmp, target)
+    return target
+
+
+def load_colab_policy(
+    obs_type: str,
+    stats: dict,
+    path: str | os.PathLike | None = None,
+    download_dir: str | os.PathLike = "data",
+    image_scale: float = 1.0,
+) -> DiffusionPolicy:
+    """A DiffusionPolicy holding the Colab's published weights (downloaded when ``path`` is None).
+
+    The Colab's files hold weights only: ``stats`` must come from the full dataset, as the Colab
+    computed them (``PushTImageDataset(...).stats`` / ``PushTStateDataset(...).stats``).
+    """
+    if obs_type not in COLAB_WEIGHTS:
+        raise ValueError(f"obs_type={obs_type!r}; the Colab published {sorted(COLAB_WEIGHTS)}")
+    if path is None:
+        path = download_colab_weights(obs_type, download_dir)
+    state_dict = torch.load(Path(path), map_location="cpu", weights_only=True)
+    config = PolicyConfig(obs_type=obs_type, num_inference_steps=10, image_scale=image_scale)
+    policy = DiffusionPolicy(config, stats)
+    policy.load_state_dict(colab_state_dict_to_policy(state_dict, obs_type), strict=True)
+    return policy.eval()

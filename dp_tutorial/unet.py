@@ -1,0 +1,268 @@
+"""The noise-prediction network of Diffusion Policy (Chi et al., 2023, Sec. 3.2 and Fig. 3b):
+a 1-D temporal UNet over the action sequence, conditioned on the diffusion step and the
+observation through FiLM.
+
+Read bottom-up: the sinusoidal step embedding, the two resampling layers, the
+Conv1d-GroupNorm-Mish block, the FiLM residual block, then the UNet that stacks them.
+Class and attribute names follow the reference Colab, so its published state dicts load
+with ``load_state_dict(strict=True)``. Only torch is needed: copy this file alone if you like.
+
+Shapes: ``B`` batch, ``T`` sequence length (``pred_horizon``, 16 in the paper), ``C``
+channels. The UNet's public interface is ``(B, T, input_dim)``; inside, convolutions run on
+``(B, C, T)``.
+"""
+
+import math
+import numbers
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+
+class SinusoidalPosEmb(nn.Module):
+    """The Transformer's sinusoidal position code, used here to embed the diffusion step ``k``.
+
+    Half of the ``dim`` outputs are ``sin(k * f_i)``, half ``cos(k * f_i)``, with frequencies
+    ``f_i`` spaced geometrically from 1 down to 1/10000: nearby steps get similar codes, far
+    ones different codes, and the MLP after it can read the step at any scale.
+    """
+
+    def __init__(self, dim: int):
+        super().__init__()
+        if dim < 4 or dim % 2:
+            raise ValueError(f"dim must be even and >= 4 (half sin, half cos), got {dim}")
+        self.dim = dim
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        """``k (B,)`` diffusion steps (any real dtype) -> ``(B, dim)`` embedding."""
+        half = self.dim // 2
+        exponents = torch.arange(half, device=k.device, dtype=torch.float32) / (half - 1)
+        freqs = torch.exp(-math.log(10000.0) * exponents)  # (half,) from 1 to 1e-4
+        angles = k.float()[:, None] * freqs[None, :]  # (B,) -> (B, half)
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)  # (B, dim)
+
+
+class Downsample1d(nn.Module):
+    """Halve the sequence length with a strided convolution (learned, unlike pooling)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.conv = nn.Conv1d(dim, dim, kernel_size=3, stride=2, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, C, T) -> (B, C, ceil(T / 2))``."""
+        return self.conv(x)
+
+
+class Upsample1d(nn.Module):
+    """Double the sequence length with a transposed convolution (the inverse of Downsample1d)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.conv = nn.ConvTranspose1d(dim, dim, kernel_size=4, stride=2, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, C, T) -> (B, C, 2 T)``."""
+        return self.conv(x)
+
+
+class Conv1dBlock(nn.Module):
+    """Conv1d -> GroupNorm -> Mish, keeping the length (odd kernel, ``kernel_size // 2`` padding).
+
+    GroupNorm, not BatchNorm: its statistics are per sample, so training and inference
+    behave alike and the EMA copy of the weights needs no running statistics.
+    """
+
+    def __init__(self, inp: int, out: int, kernel_size: int, n_groups: int = 8):
+        super().__init__()
+        if out % n_groups:
+            raise ValueError(f"out channels {out} must be divisible by n_groups={n_groups}")
+        self.block = nn.Sequential(
+            nn.Conv1d(inp, out, kernel_size, padding=kernel_size // 2),
+            nn.GroupNorm(n_groups, out),
+            nn.Mish(),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, inp, T) -> (B, out, T)``."""
+        return self.block(x)
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    """Two Conv1dBlocks with FiLM between them, plus a residual path.
+
+    FiLM (Perez et al., 2018): the condition vector (step embedding and observation
+    features) is mapped to one scale and one shift per channel, and the first block's
+    output becomes ``scale * h + shift``. The condition thus steers every channel at every
+    time step without being concatenated to the sequence. The linear layer's first
+    ``out_channels`` outputs are the scales, the next ``out_channels`` the shifts (the
+    reference's order, so its weights mean the same here).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        cond_dim: int,
+        kernel_size: int = 3,
+        n_groups: int = 8,
+    ):
+        super().__init__()
+        self.out_channels = out_channels
+        self.blocks = nn.ModuleList(
+            [
+                Conv1dBlock(in_channels, out_channels, kernel_size, n_groups),
+                Conv1dBlock(out_channels, out_channels, kernel_size, n_groups),
+            ]
+        )
+        # Mish first: the condition arrives as the raw output of a linear layer (step MLP).
+        self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * out_channels))
+        # A 1x1 convolution matches the channels of the residual only when they differ.
+        self.residual_conv = (
+            nn.Conv1d(in_channels, out_channels, 1)
+            if in_channels != out_channels
+            else nn.Identity()
+        )
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """``x (B, in_channels, T)``, ``cond (B, cond_dim)`` -> ``(B, out_channels, T)``."""
+        h = self.blocks[0](x)  # (B, in, T) -> (B, out, T)
+        film = self.cond_encoder(cond)  # (B, cond_dim) -> (B, 2 out)
+        scale, shift = film[:, : self.out_channels, None], film[:, self.out_channels :, None]
+        h = scale * h + shift  # (B, out, 1) broadcast over T
+        h = self.blocks[1](h)
+        return h + self.residual_conv(x)  # (B, in, T) -> (B, out, T) on the residual path
+
+
+class ConditionalUnet1D(nn.Module):
+    """The noise-prediction UNet: predicts the noise in a noisy action sequence.
+
+    ``down_dims`` sets the channels of each level; every level but the last halves the
+    sequence, so ``T`` must be divisible by ``2 ** (len(down_dims) - 1)`` (4 for the
+    default, and ``pred_horizon = 16`` is). The condition seen by every residual block is
+    the step embedding (``diffusion_step_embed_dim``) concatenated with ``global_cond``
+    (the observation features over ``obs_horizon`` frames).
+
+    Reference sizes: ``input_dim=2`` with ``global_cond_dim = 2 * (512 + 2)`` (image
+    features and agent position, 2 frames) has 79,947,266 parameters; with
+    ``global_cond_dim = 2 * 5`` (state) 65,353,218.
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        global_cond_dim: int,
+        diffusion_step_embed_dim: int = 256,
+        down_dims: Sequence[int] = (256, 512, 1024),
+        kernel_size: int = 5,
+        n_groups: int = 8,
+    ):
+        super().__init__()
+        down_dims = tuple(down_dims)
+        if input_dim < 1 or global_cond_dim < 0:
+            raise ValueError(
+                f"need input_dim >= 1 and global_cond_dim >= 0, got {input_dim}, {global_cond_dim}"
+            )
+        if not down_dims:
+            raise ValueError("down_dims must name at least one level, got ()")
+        if kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be odd to keep the length, got {kernel_size}")
+        self.input_dim = input_dim
+        self.global_cond_dim = global_cond_dim
+        self.down_dims = down_dims
+
+        dsed = diffusion_step_embed_dim
+        self.diffusion_step_encoder = nn.Sequential(
+            SinusoidalPosEmb(dsed),
+            nn.Linear(dsed, 4 * dsed),  # widen, as in the Transformer's feed-forward
+            nn.Mish(),
+            nn.Linear(4 * dsed, dsed),
+        )
+        cond_dim = dsed + global_cond_dim
+
+        def res_block(c_in: int, c_out: int) -> ConditionalResidualBlock1D:
+            return ConditionalResidualBlock1D(c_in, c_out, cond_dim, kernel_size, n_groups)
+
+        levels = list(zip((input_dim, *down_dims[:-1]), down_dims, strict=True))  # (c_in, c_out)
+        self.down_modules = nn.ModuleList(
+            nn.ModuleList(
+                [
+                    res_block(c_in, c_out),
+                    res_block(c_out, c_out),
+                    Downsample1d(c_out) if i < len(levels) - 1 else nn.Identity(),
+                ]
+            )
+            for i, (c_in, c_out) in enumerate(levels)
+        )
+        mid = down_dims[-1]
+        self.mid_modules = nn.ModuleList([res_block(mid, mid), res_block(mid, mid)])
+        # Up levels mirror the down levels but the first; input = features + skip, hence 2 x.
+        self.up_modules = nn.ModuleList(
+            nn.ModuleList(
+                [res_block(2 * c_out, c_in), res_block(c_in, c_in), Upsample1d(c_in)]
+            )
+            for c_in, c_out in reversed(levels[1:])
+        )
+        self.final_conv = nn.Sequential(
+            Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
+            nn.Conv1d(down_dims[0], input_dim, 1),  # back to action dimensions
+        )
+
+    def _step_tensor(self, timestep, batch: int, device: torch.device) -> torch.Tensor:
+        """``int | 0-d | (1,) | (B,)`` diffusion step(s) -> ``(B,)`` tensor on ``device``."""
+        if isinstance(timestep, bool) or not isinstance(timestep, numbers.Real | torch.Tensor):
+            raise TypeError(
+                f"timestep must be an int, a 0-d tensor or a (B,) tensor, got {type(timestep)}"
+            )
+        k = torch.as_tensor(timestep, device=device)
+        if k.ndim == 0 or k.shape == (1,):
+            return k.reshape(1).expand(batch)  # one step for the whole batch
+        if k.shape != (batch,):
+            raise ValueError(
+                f"timestep must be 0-d, (1,) or (B,)=({batch},), got shape {tuple(k.shape)}"
+            )
+        return k
+
+    def forward(
+        self,
+        sample: torch.Tensor,
+        timestep: int | torch.Tensor,
+        global_cond: torch.Tensor,
+    ) -> torch.Tensor:
+        """Predict the noise: ``sample (B, T, input_dim)``, ``timestep`` int, 0-d or ``(B,)``,
+        ``global_cond (B, global_cond_dim)`` -> ``(B, T, input_dim)``."""
+        levels_down = len(self.down_dims) - 1
+        if sample.ndim != 3 or sample.shape[-1] != self.input_dim:
+            raise ValueError(
+                f"sample must be (B, T, {self.input_dim}), got {tuple(sample.shape)}"
+            )
+        batch, length = sample.shape[0], sample.shape[1]
+        if length % 2**levels_down:
+            raise ValueError(
+                f"sequence length T={length} must be divisible by 2**{levels_down}="
+                f"{2**levels_down} so that {levels_down} halvings and doublings restore it"
+            )
+        if global_cond.shape != (batch, self.global_cond_dim):
+            raise ValueError(
+                f"global_cond must be (B, global_cond_dim)=({batch}, {self.global_cond_dim}), "
+                f"got {tuple(global_cond.shape)}"
+            )
+        k = self._step_tensor(timestep, batch, sample.device)
+        cond = torch.cat([self.diffusion_step_encoder(k), global_cond], dim=-1)  # (B, cond_dim)
+
+        x = sample.transpose(1, 2)  # (B, T, input_dim) -> (B, input_dim, T)
+        skips = []
+        for res1, res2, downsample in self.down_modules:
+            x = res2(res1(x, cond), cond)  # (B, c_in, t) -> (B, c_out, t)
+            skips.append(x)
+            x = downsample(x)  # t -> t / 2, but at the last level
+        for res in self.mid_modules:
+            x = res(x, cond)
+        # The first level's skip goes unused: the reference has one up level fewer than down.
+        for res1, res2, upsample in self.up_modules:
+            x = torch.cat([x, skips.pop()], dim=1)  # (B, c, t) -> (B, 2 c, t)
+            x = res2(res1(x, cond), cond)
+            x = upsample(x)  # t -> 2 t
+        x = self.final_conv(x)  # (B, down_dims[0], T) -> (B, input_dim, T)
+        return x.transpose(1, 2)  # (B, input_dim, T) -> (B, T, input_dim)

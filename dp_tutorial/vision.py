@@ -1,0 +1,291 @@
+"""The visual observation encoder of Diffusion Policy (Chi et al., 2023, Sec. 3.3): a ResNet
+trunk with GroupNorm instead of BatchNorm, optional spatial-softmax pooling, random/centre
+crop, and one encoder per camera.
+
+Read bottom-up: the torchvision ResNet, the BatchNorm -> GroupNorm swap, spatial softmax
+(soft arg-max keypoints), the crop, then ``ImageEncoder`` and ``MultiCameraEncoder``.
+With ``pool="avg"`` and ``group_norm=True`` the ``backbone`` is exactly the reference Colab's
+``vision_encoder`` (ResNet-18, fc removed, GroupNorm with 16 channels per group), so its
+state dict loads into ``ImageEncoder().backbone``. Only torch and torchvision are needed.
+
+Images are ``(B, 3, H, W)`` floats in [0, 1]. ImageNet normalization is applied only with
+pretrained weights by default (``imagenet_norm=None``): a pretrained trunk expects the
+statistics it was trained on, while a trunk trained from scratch (the Colab's, and this
+tutorial's default) sees the raw [0, 1] image, so the Colab's checkpoints keep working.
+"""
+
+from collections.abc import Mapping, Sequence
+
+import torch
+import torchvision
+from torch import nn
+from torchvision.transforms.v2 import functional as TF
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+_BATCHNORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
+
+
+def get_resnet(name: str = "resnet18", weights=None) -> nn.Module:
+    """A torchvision ResNet with ``fc`` replaced by identity: ``(B, 3, H, W) -> (B, 512)``
+    for resnet18/34 (2048 for resnet50 and up), through its global average pooling.
+
+    ``weights``: ``None`` (random init, no download) or a torchvision weights name such as
+    ``"IMAGENET1K_V1"`` (downloaded on first use).
+    """
+    if not name.startswith(("resnet", "resnext", "wide_resnet")):
+        raise ValueError(f"name must be a torchvision ResNet such as 'resnet18', got {name!r}")
+    net = torchvision.models.get_model(name, weights=weights)
+    net.fc = nn.Identity()  # keep the pooled features, drop the ImageNet classifier
+    return net
+
+
+def replace_bn_with_gn(module: nn.Module, features_per_group: int = 16) -> nn.Module:
+    """Replace every BatchNorm in ``module`` by a GroupNorm with ``C // features_per_group``
+    groups; returns the module (changed in place, or the new GroupNorm if it was one).
+
+    Why: BatchNorm's running statistics follow the training weights, not their EMA average
+    used at inference, and depend on the batch; GroupNorm normalizes each sample alone.
+    The new layers start fresh (weight 1, bias 0), so this throws away pretrained statistics.
+    """
+    if features_per_group < 1:
+        raise ValueError(f"features_per_group must be >= 1, got {features_per_group}")
+
+    def group_norm(name: str, bn: nn.Module) -> nn.GroupNorm:
+        if bn.num_features % features_per_group:
+            raise ValueError(
+                f"{name or 'module'}: {bn.num_features} channels are not divisible by "
+                f"features_per_group={features_per_group}"
+            )
+        return nn.GroupNorm(bn.num_features // features_per_group, bn.num_features)
+
+    if isinstance(module, _BATCHNORMS):
+        return group_norm("", module)
+    for name, parent in list(module.named_modules()):
+        for child_name, child in list(parent.named_children()):
+            if isinstance(child, _BATCHNORMS):
+                setattr(parent, child_name, group_norm(f"{name}.{child_name}".lstrip("."), child))
+    left = [name for name, m in module.named_modules() if isinstance(m, _BATCHNORMS)]
+    if left:  # e.g. a BatchNorm held outside a registered submodule
+        raise RuntimeError(f"BatchNorm layers left after the swap: {left}")
+    return module
+
+
+def soft_argmax_2d(features: torch.Tensor) -> torch.Tensor:
+    """Expected image position of each channel: ``(B, K, H, W) -> (B, K, 2)`` as ``(x, y)``.
+
+    Each channel's softmax over its ``H x W`` cells is a probability map; the keypoint is
+    the mean position under it, on a grid like ``np.linspace(-1, 1, W)`` for x (columns,
+    left to right) and ``np.linspace(-1, 1, H)`` for y (rows, top to bottom).
+    """
+    if features.ndim != 4:
+        raise ValueError(f"features must be (B, K, H, W), got {tuple(features.shape)}")
+    height, width = features.shape[-2:]
+    xs = torch.linspace(-1.0, 1.0, width, device=features.device, dtype=features.dtype)
+    ys = torch.linspace(-1.0, 1.0, height, device=features.device, dtype=features.dtype)
+    prob = features.flatten(2).softmax(dim=-1).unflatten(-1, (height, width))  # (B, K, H, W)
+    x = (prob.sum(dim=-2) * xs).sum(dim=-1)  # marginal over columns: (B, K, W) -> (B, K)
+    y = (prob.sum(dim=-1) * ys).sum(dim=-1)  # marginal over rows: (B, K, H) -> (B, K)
+    return torch.stack([x, y], dim=-1)  # (B, K, 2)
+
+
+class SpatialSoftmax(nn.Module):
+    """Learned keypoints (Levine et al., 2016): a 1x1 convolution makes ``num_keypoints``
+    feature maps and ``soft_argmax_2d`` turns each into one ``(x, y)`` in [-1, 1].
+
+    Unlike average pooling it keeps *where* things are, which is what pushing needs.
+    """
+
+    def __init__(self, input_shape: Sequence[int], num_keypoints: int):
+        super().__init__()
+        if len(input_shape) != 3 or min(input_shape) < 1:
+            raise ValueError(f"input_shape must be (C, H, W), got {tuple(input_shape)}")
+        if num_keypoints < 1:
+            raise ValueError(f"num_keypoints must be >= 1, got {num_keypoints}")
+        self.input_shape = tuple(input_shape)
+        self.num_keypoints = num_keypoints
+        self.keypoint_conv = nn.Conv2d(input_shape[0], num_keypoints, kernel_size=1)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """``(B, C, H, W) -> (B, num_keypoints, 2)`` keypoints ``(x, y)`` in [-1, 1]."""
+        if tuple(features.shape[1:]) != self.input_shape:
+            raise ValueError(
+                f"features must be (B, *{self.input_shape}), got {tuple(features.shape)}"
+            )
+        return soft_argmax_2d(self.keypoint_conv(features))  # (B, C, H, W) -> (B, K, 2)
+
+
+def random_crop(images: torch.Tensor, crop_shape: Sequence[int], generator=None) -> torch.Tensor:
+    """A different random ``crop_shape`` window per image: ``(B, C, H, W) -> (B, C, h, w)``."""
+    (batch, _, height, width), (h, w) = images.shape, crop_shape
+    if h > height or w > width:
+        raise ValueError(f"crop_shape {tuple(crop_shape)} exceeds the image {(height, width)}")
+    top = torch.randint(0, height - h + 1, (batch,), generator=generator).to(images.device)
+    left = torch.randint(0, width - w + 1, (batch,), generator=generator).to(images.device)
+    rows = top[:, None] + torch.arange(h, device=images.device)  # (B, h)
+    cols = left[:, None] + torch.arange(w, device=images.device)  # (B, w)
+    index = torch.arange(batch, device=images.device)[:, None, None]
+    # Advanced indices on dims 0, 2, 3 around a slice: the result is (B, h, w, C).
+    return images[index, :, rows[:, :, None], cols[:, None, :]].permute(0, 3, 1, 2)
+
+
+class Crop(nn.Module):
+    """Random crop while training (a small translation augmentation; the paper crops
+    Push-T's 96x96 to 84x84), centre crop in eval mode so inference is deterministic."""
+
+    def __init__(self, crop_shape: Sequence[int]):
+        super().__init__()
+        if len(crop_shape) != 2 or min(crop_shape) < 1:
+            raise ValueError(f"crop_shape must be (h, w) with positive sizes, got {crop_shape}")
+        self.crop_shape = tuple(crop_shape)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """``(B, C, H, W) -> (B, C, h, w)``."""
+        if self.training:
+            return random_crop(images, self.crop_shape)
+        if self.crop_shape[0] > images.shape[-2] or self.crop_shape[1] > images.shape[-1]:
+            raise ValueError(f"crop_shape {self.crop_shape} exceeds the image {images.shape[-2:]}")
+        return TF.center_crop(images, list(self.crop_shape))
+
+
+class ImageEncoder(nn.Module):
+    """One camera's images -> one feature vector each: crop, normalize, ResNet, pool.
+
+    ``pool="avg"``: the ResNet's global average pooling (the Colab; 512 features for
+    resnet18). ``pool="spatial_softmax"``: the trunk up to its last feature map, then
+    ``num_keypoints`` learned keypoints, a linear layer and ReLU (2 x ``num_keypoints``
+    features; the paper's encoder). ``out_dim`` is measured by a dry run on ``input_shape``.
+
+    ``crop_shape=(84, 84)`` adds the train/eval crop before the trunk. ``imagenet_norm``:
+    subtract ImageNet's mean and divide by its std first; ``None`` means "only with
+    pretrained ``weights``" (which need ``group_norm=False``).
+    """
+
+    def __init__(
+        self,
+        name: str = "resnet18",
+        weights=None,
+        group_norm: bool = True,
+        pool: str = "avg",
+        num_keypoints: int = 32,
+        crop_shape: Sequence[int] | None = None,
+        input_shape: Sequence[int] = (3, 96, 96),
+        imagenet_norm: bool | None = None,
+    ):
+        super().__init__()
+        if weights is not None and group_norm:
+            raise ValueError(
+                f"weights={weights!r} with group_norm=True: replacing BatchNorm by GroupNorm "
+                "discards the pretrained normalization and breaks the pretrained features; "
+                "use weights=None (train from scratch) or group_norm=False"
+            )
+        if pool not in ("avg", "spatial_softmax"):
+            raise ValueError(f"pool must be 'avg' or 'spatial_softmax', got {pool!r}")
+        if len(input_shape) != 3 or input_shape[0] != 3:
+            raise ValueError(f"input_shape must be (3, H, W), got {tuple(input_shape)}")
+        self.input_shape = tuple(input_shape)
+        self.crop = Crop(crop_shape) if crop_shape is not None else nn.Identity()
+        self.imagenet_norm = weights is not None if imagenet_norm is None else imagenet_norm
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN)[:, None, None], persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD)[:, None, None], persistent=False)
+
+        resnet = get_resnet(name, weights)
+        if group_norm:
+            resnet = replace_bn_with_gn(resnet)
+        if pool == "avg":
+            self.backbone = resnet  # ends in avgpool + flatten + identity fc: (B, 512)
+            self.pool = nn.Identity()
+            self.head = nn.Identity()
+        else:
+            # Drop avgpool and fc: the trunk leaves a (B, C, H/32, W/32) feature map.
+            self.backbone = nn.Sequential(*list(resnet.children())[:-2])
+            feature_shape = self._dry_run(self.features).shape[1:]  # (C, h, w)
+            self.pool = SpatialSoftmax(feature_shape, num_keypoints)
+            self.head = nn.Sequential(
+                nn.Flatten(),  # (B, K, 2) -> (B, 2 K)
+                nn.Linear(2 * num_keypoints, 2 * num_keypoints),
+                nn.ReLU(),
+            )
+        self.out_dim = self._dry_run(self.encode).shape[-1]
+
+    @torch.no_grad()
+    def _dry_run(self, fn) -> torch.Tensor:
+        """Run ``fn`` on one blank image in eval mode (no BatchNorm statistics change)."""
+        was_training = self.training
+        self.eval()
+        try:
+            return fn(torch.zeros(1, *self.input_shape))
+        finally:
+            self.train(was_training)
+
+    def _check(self, images: torch.Tensor) -> None:
+        if not torch.is_floating_point(images):
+            raise TypeError(
+                f"images must be floats in [0, 1] (divide uint8 by 255), got {images.dtype}"
+            )
+        if images.ndim < 4 or tuple(images.shape[-3:]) != self.input_shape:
+            raise ValueError(
+                f"images must be (..., *{self.input_shape}), got {tuple(images.shape)}"
+            )
+
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        """Crop and normalize, then the trunk: ``(B, 3, H, W)`` -> ``(B, 512)`` for
+        ``pool="avg"``, or the last feature map ``(B, C, h, w)`` for spatial softmax."""
+        x = self.crop(images)  # (B, 3, H, W) -> (B, 3, h, w) when cropping
+        if self.imagenet_norm:
+            x = (x - self.mean) / self.std
+        return self.backbone(x)
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, H, W) -> (B, out_dim)`` without input checks (used by the dry run)."""
+        return self.head(self.pool(self.features(images)))
+
+    def keypoints(self, images: torch.Tensor) -> torch.Tensor:
+        """Spatial-softmax keypoints ``(B, num_keypoints, 2)``, ``(x, y)`` in [-1, 1] over the
+        cropped image (the centre crop in eval mode)."""
+        if not isinstance(self.pool, SpatialSoftmax):
+            raise ValueError("keypoints need pool='spatial_softmax'")
+        self._check(images)
+        return self.pool(self.features(images))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """``(..., 3, H, W)`` floats in [0, 1] -> ``(..., out_dim)``; leading dims such as
+        ``(B, obs_horizon)`` are kept."""
+        self._check(images)
+        lead = images.shape[:-3]
+        out = self.encode(images.reshape(-1, *self.input_shape))  # (N, 3, H, W) -> (N, out_dim)
+        return out.reshape(*lead, self.out_dim)
+
+
+class MultiCameraEncoder(nn.Module):
+    """One ``ImageEncoder`` per camera (no weight sharing, as in the paper), features
+    concatenated in the cameras' order.
+
+    ``cameras``: a mapping ``name -> encoder``, or a sequence of names with ``encoder_kwargs``
+    for an ``ImageEncoder`` each.
+    """
+
+    def __init__(self, cameras: Mapping[str, nn.Module] | Sequence[str], **encoder_kwargs):
+        super().__init__()
+        if isinstance(cameras, str):
+            raise TypeError(f"cameras must be a mapping or a list of names, got {cameras!r}")
+        if isinstance(cameras, Mapping):
+            if encoder_kwargs:
+                raise TypeError(
+                    f"encoder_kwargs {sorted(encoder_kwargs)} apply to camera names, not encoders"
+                )
+            encoders = dict(cameras)
+        else:
+            encoders = {name: ImageEncoder(**encoder_kwargs) for name in cameras}
+        if not encoders:
+            raise ValueError("cameras must name at least one camera")
+        self.encoders = nn.ModuleDict(encoders)
+        self.out_dim = sum(enc.out_dim for enc in self.encoders.values())
+
+    def forward(self, images: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """``{camera: (..., 3, H, W)}`` -> ``(..., out_dim)``."""
+        if set(images) != set(self.encoders):
+            raise ValueError(
+                f"expected images for cameras {sorted(self.encoders)}, got {sorted(images)}"
+            )
+        return torch.cat([enc(images[name]) for name, enc in self.encoders.items()], dim=-1)

@@ -1,0 +1,75 @@
+"""Batched receding-horizon evaluation: protocol, metrics file, videos, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dp_tutorial.evaluate import EvalConfig, evaluate, main, stack_history
+from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
+
+TINY = dict(down_dims=(16, 32, 64), diffusion_step_embed_dim=16, num_inference_steps=3)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    stats = {
+        "obs": {"min": np.zeros(20, np.float32), "max": np.full(20, 512.0, np.float32)},
+        "action": {"min": np.full(2, 20.0, np.float32), "max": np.full(2, 490.0, np.float32)},
+    }
+    return DiffusionPolicy(PolicyConfig(obs_type="keypoints", **TINY), stats).eval()
+
+
+def test_metrics_follow_the_protocol_and_files_are_written(policy, tmp_path):
+    cfg = EvalConfig(episodes=3, max_steps=20, videos=1)
+    metrics = evaluate(policy, cfg, out=tmp_path, progress=False)
+    episodes = metrics["episodes"]
+    assert [e["seed"] for e in episodes] == [100000, 100001, 100002]
+    assert all(0 < e["steps"] <= 20 for e in episodes)
+    # Actions come in chunks of action_horizon = 8 unless an episode ends first.
+    assert all(e["steps"] == 20 or e["success"] for e in episodes)
+    assert all(0.0 <= e["max_reward"] <= 1.0 for e in episodes)
+    assert metrics["mean_max_reward"] == pytest.approx(np.mean([e["max_reward"] for e in episodes]))
+    assert metrics["success_rate"] == pytest.approx(np.mean([e["success"] for e in episodes]))
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["episodes"] == episodes and saved["num_inference_steps"] == 3
+    assert (tmp_path / "episode_100000.mp4").stat().st_size > 0
+    assert (tmp_path / "episode_100000.gif").stat().st_size > 0
+    assert not (tmp_path / "episode_100001.mp4").exists()
+
+
+def test_reruns_repeat_and_sequential_mode_runs_the_same_protocol(policy):
+    cfg = EvalConfig(episodes=2, max_steps=16, videos=0)
+    first = evaluate(policy, cfg, progress=False)
+    again = evaluate(policy, cfg, progress=False)
+    assert first["episodes"] == again["episodes"]  # seeded diffusion noise
+    sequential = evaluate(policy, EvalConfig(episodes=2, max_steps=16, videos=0, batched=False),
+                          progress=False)
+    assert [e["seed"] for e in sequential["episodes"]] == [100000, 100001]
+    assert all(e["steps"] == 16 or e["success"] for e in sequential["episodes"])
+
+
+def test_stack_history_shapes():
+    from collections import deque
+
+    low = [deque([np.zeros(20), np.ones(20)]) for _ in range(3)]
+    assert stack_history(low, "keypoints").shape == (3, 2, 20)
+    images = [deque([{"image": np.zeros((3, 96, 96)), "agent_pos": np.zeros(2)}] * 2)]
+    stacked = stack_history(images, "image")
+    assert stacked["image"].shape == (1, 2, 3, 96, 96) and stacked["agent_pos"].shape == (1, 2, 2)
+
+
+def test_config_and_cli_errors(policy, tmp_path, capsys):
+    with pytest.raises(ValueError, match="episodes=0"):
+        EvalConfig(episodes=0)
+    with pytest.raises(ValueError, match="videos=5"):
+        EvalConfig(episodes=2, videos=5)
+    assert main(["--ckpt", str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 1
+    assert "no checkpoint" in capsys.readouterr().err
+    path = policy.save(tmp_path / "policy.pt")
+    assert main(["--ckpt", str(path), "--out", str(tmp_path / "eval"), "--episodes", "1",
+                 "--max-steps", "8", "--videos", "0", "--no-progress"]) == 0
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert len(metrics["episodes"]) == 1 and metrics["episodes"][0]["steps"] == 8

@@ -1,0 +1,166 @@
+"""DiffusionPolicy: loss, sampling, shape checks, checkpoints and the Colab weights."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dp_tutorial.policy import (
+    DiffusionPolicy,
+    PolicyConfig,
+    colab_state_dict_to_policy,
+    load_colab_policy,
+    read_checkpoint,
+)
+
+MANIFEST = Path(__file__).resolve().parents[2] / "shared" / "reference" / "colab_state_dicts.json"
+TINY = dict(down_dims=(16, 32, 64), diffusion_step_embed_dim=16, num_inference_steps=4)
+
+
+def low_dim_stats(dim: int) -> dict:
+    return {
+        "obs": {"min": np.zeros(dim, np.float32), "max": np.full(dim, 512.0, np.float32)},
+        "action": {"min": np.full(2, 10.0, np.float32), "max": np.full(2, 500.0, np.float32)},
+    }
+
+
+def image_stats() -> dict:
+    stats = low_dim_stats(2)
+    return {"agent_pos": stats["obs"], "action": stats["action"]}
+
+
+@pytest.fixture(scope="module")
+def keypoint_policy():
+    torch.manual_seed(0)
+    return DiffusionPolicy(PolicyConfig(obs_type="keypoints", **TINY), low_dim_stats(20)).eval()
+
+
+def test_config_checks_name_the_bad_values():
+    with pytest.raises(ValueError, match="obs_type='pixels'"):
+        PolicyConfig(obs_type="pixels")
+    with pytest.raises(ValueError, match="pred_horizon=8"):
+        PolicyConfig(pred_horizon=8, action_horizon=8, obs_horizon=2)
+    with pytest.raises(ValueError, match="num_inference_steps=0"):
+        PolicyConfig(num_inference_steps=0)
+
+
+def test_loss_is_a_finite_scalar_with_gradients(keypoint_policy):
+    batch = {"obs": torch.rand(4, 2, 20) * 2 - 1, "action": torch.rand(4, 16, 2) * 2 - 1}
+    keypoint_policy.train()
+    loss = keypoint_policy.compute_loss(batch)
+    keypoint_policy.eval()
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    loss.backward()
+    grads = [p.grad for p in keypoint_policy.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    keypoint_policy.zero_grad()
+
+
+def test_predict_action_shapes_range_and_executed_chunk(keypoint_policy):
+    obs = np.random.default_rng(0).uniform(0, 512, size=(3, 2, 20)).astype(np.float32)
+    gen = torch.Generator().manual_seed(1)
+    out = keypoint_policy.predict_action(obs, generator=gen, return_trajectory=True)
+    assert out["action_pred"].shape == (3, 16, 2)
+    assert out["action"].shape == (3, 8, 2)
+    # The executed chunk starts at the current step, obs_horizon - 1 into the prediction.
+    torch.testing.assert_close(out["action"], out["action_pred"][:, 1:9])
+    # clip_sample keeps normalized samples in [-1, 1], i.e. inside the action stats range.
+    assert out["action_pred"].min() >= 10.0 - 1e-3 and out["action_pred"].max() <= 500.0 + 1e-3
+    assert out["trajectory"].shape == (4 + 1, 3, 16, 2)
+    torch.testing.assert_close(out["trajectory"][-1], out["action_pred"])
+
+
+def test_ddpm_uses_all_training_steps(keypoint_policy):
+    scheduler = keypoint_policy.make_sampler(sampler="ddpm")
+    assert len(scheduler.timesteps) == 100
+    assert len(keypoint_policy.make_sampler(num_inference_steps=5).timesteps) == 5
+    with pytest.raises(ValueError, match="sampler='euler'"):
+        keypoint_policy.make_sampler(sampler="euler")
+
+
+def test_same_generator_same_actions(keypoint_policy):
+    obs = np.full((2, 2, 20), 100.0, np.float32)
+    a = keypoint_policy.predict_action(obs, generator=torch.Generator().manual_seed(7))["action"]
+    b = keypoint_policy.predict_action(obs, generator=torch.Generator().manual_seed(7))["action"]
+    torch.testing.assert_close(a, b)
+
+
+def test_wrong_observation_shape_names_the_expected_shape(keypoint_policy):
+    with pytest.raises(ValueError, match=r"shape \(1, 2, 5\); expected \(B, 2, 20\)"):
+        keypoint_policy.predict_action(np.zeros((1, 2, 5), np.float32))
+    with pytest.raises(ValueError, match=r"expected \(B, 2, 20\)"):
+        keypoint_policy.predict_action(np.zeros((2, 20), np.float32))
+
+
+def test_missing_stats_are_named():
+    with pytest.raises(ValueError, match="lack \\['agent_pos'\\]"):
+        DiffusionPolicy(PolicyConfig(obs_type="image", **TINY), low_dim_stats(2))
+
+
+def test_image_policy_encodes_both_frames_and_agent_pos():
+    torch.manual_seed(0)
+    cfg = PolicyConfig(obs_type="image", crop_shape=(84, 84), **TINY)
+    policy = DiffusionPolicy(cfg, image_stats()).eval()
+    obs = {"image": torch.rand(2, 2, 3, 96, 96), "agent_pos": torch.rand(2, 2, 2) * 512}
+    out = policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    assert out["action"].shape == (2, 8, 2)
+    cond = policy.encode_obs(policy.normalize_obs(obs))
+    assert cond.shape == (2, 2 * (policy.obs_encoder.out_dim + 2))
+    with pytest.raises(ValueError, match="image"):
+        policy.predict_action({"image": torch.rand(2, 2, 3, 64, 64), "agent_pos": obs["agent_pos"]})
+    with pytest.raises(ValueError, match="need keys \\['agent_pos'\\]"):
+        policy.predict_action({"image": obs["image"]})
+
+
+def test_save_load_round_trip_is_safe_and_exact(keypoint_policy, tmp_path):
+    path = keypoint_policy.save(tmp_path / "ckpt" / "policy.pt", epoch=3, step=42)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["policy.pt"]  # no temp file left
+    raw = torch.load(path, weights_only=True)  # a checkpoint must not be able to run code
+    assert raw["epoch"] == 3 and raw["step"] == 42
+    assert json.dumps(raw["stats"]) and json.dumps(raw["config"])  # plain values, no pickles
+    loaded = DiffusionPolicy.load(path)
+    obs = np.full((1, 2, 20), 200.0, np.float32)
+    a = keypoint_policy.predict_action(obs, generator=torch.Generator().manual_seed(3))["action"]
+    b = loaded.predict_action(obs, generator=torch.Generator().manual_seed(3))["action"]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_checkpoint_of_another_kind_is_refused_by_name(keypoint_policy, tmp_path):
+    path = keypoint_policy.save(tmp_path / "policy.pt")
+    with pytest.raises(ValueError, match="obs_type: checkpoint 'keypoints' vs requested 'state'"):
+        DiffusionPolicy.load(path, expected=PolicyConfig(obs_type="state", **TINY))
+    wider = {**TINY, "down_dims": (32, 64, 128)}
+    with pytest.raises(ValueError, match="down_dims"):
+        DiffusionPolicy.load(path, expected=PolicyConfig(obs_type="keypoints", **wider))
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a dp_tutorial checkpoint"):
+        read_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        read_checkpoint(tmp_path / "missing.pt")
+
+
+def manifest_state_dict(section: str) -> dict[str, torch.Tensor]:
+    shapes = json.loads(MANIFEST.read_text())[section]
+    gen = torch.Generator().manual_seed(0)
+    return {name: torch.randn(shape, generator=gen) * 0.01 for name, shape in shapes.items()}
+
+
+@pytest.mark.skipif(not MANIFEST.is_file(), reason="shared/reference manifest not present")
+@pytest.mark.parametrize(("obs_type", "section"),
+                         [("state", "state_noise_pred_net"), ("image", "vision_nets")])
+def test_colab_state_dicts_load_into_a_policy(obs_type, section, tmp_path):
+    state_dict = manifest_state_dict(section)
+    path = tmp_path / f"{obs_type}.ckpt"
+    torch.save(state_dict, path)
+    stats = image_stats() if obs_type == "image" else low_dim_stats(5)
+    policy = load_colab_policy(obs_type, stats, path=path)
+    renamed = colab_state_dict_to_policy(state_dict, obs_type)
+    loaded = policy.state_dict()
+    assert set(renamed) == set(loaded)
+    name = next(iter(renamed))
+    torch.testing.assert_close(loaded[name], renamed[name])
+    if obs_type == "state":
+        out = policy.predict_action(np.full((1, 2, 5), 256.0, np.float32), num_inference_steps=2)
+        assert out["action"].shape == (1, 8, 2)
