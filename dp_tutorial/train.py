@@ -103,11 +103,16 @@ def make_config(preset: str, obs_type: str, out: str, **overrides) -> TrainConfi
         settings = dict(epochs=2, batch_size=16, max_episodes=3, val_ratio=0.34, save_every=1,
                         warmup_steps=5)
     elif preset == "cpu":  # the best policy this 2-core machine trains in 30 minutes (README)
+        # Measured here (keypoints, 2 threads): a (64, 128, 256) UNet (4.2M parameters) trains
+        # at 270 samples/s at batch 64, 316 at 128, 339 at 256; wider ones are 2-4x slower.
+        # In a fixed time more optimizer steps beat bigger batches, so batch 64: 17 epochs of
+        # the 206 demonstrations are about 26 minutes. DDPM-100 sampling is the default: it
+        # scores clearly higher than DDIM-10 on an under-trained network, at 4 ms a step.
         policy = PolicyConfig(
             obs_type=obs_type, down_dims=(64, 128, 256), diffusion_step_embed_dim=64,
-            num_inference_steps=10,
+            sampler="ddpm", num_inference_steps=100,
         )
-        settings = dict(epochs=60, batch_size=256, save_every=10)
+        settings = dict(epochs=17, batch_size=64, save_every=2)
     else:  # the Colab's sizes
         policy = PolicyConfig(obs_type=obs_type, crop_shape=None)
         settings = dict(epochs=100, batch_size=64 if image else 256, save_every=10)
@@ -382,6 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="run folder (checkpoint, log, loss curve)")
     parser.add_argument("--epochs", type=int, help="override the preset's number of epochs")
     parser.add_argument("--batch-size", type=int, help="override the preset's batch size")
+    parser.add_argument("--lr", type=float, help="override the preset's learning rate")
     parser.add_argument("--seed", type=int, help="override the seed (default 0)")
     parser.add_argument("--data", help="Push-T store or its folder (default: $DP_TUTORIAL_DATA)")
     parser.add_argument("--device", help="cuda, mps or cpu (default: the best available)")
@@ -391,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     overrides = {k: v for k, v in dict(epochs=args.epochs, batch_size=args.batch_size,
-                                       seed=args.seed, data=args.data,
+                                       lr=args.lr, seed=args.seed, data=args.data,
                                        device=args.device).items() if v is not None}
     try:
         cfg = make_config(args.preset, args.obs, args.out, **overrides)
