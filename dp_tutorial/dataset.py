@@ -612,11 +612,10 @@ class PushTImageDataset(_PushTWindows):
         """``rows`` ``(B, T)`` -> ``image (B, To, 3, 96, 96)``, ``agent_pos (B, To, 2)``,
         ``action (B, T, 2)``."""
         observed = rows[:, : self.horizons.obs_horizon]  # (B, To)
-        image = np.empty((*observed.shape, *self.frames.shape[1:]), np.float32)  # (B, To, 3, H, W)
-        for sample, frames in enumerate(observed):  # gather + convert in one cache-sized pass
-            np.divide(self.frames[frames], np.float32(255), out=image[sample])  # exact 255 -> 1
+        frames = torch.from_numpy(self.frames[observed])  # (B, To, 3, H, W) uint8 gather
         return {
-            "image": torch.from_numpy(image),
+            # torch splits the float conversion over its threads (2x faster on 2 cores).
+            "image": frames.to(torch.float32).div_(255.0),  # exact: 255 -> 1.0
             "agent_pos": torch.from_numpy(self.agent_pos[observed]),  # (B, To, 2)
             "action": torch.from_numpy(self.action[rows]),  # (B, T, 2)
         }
