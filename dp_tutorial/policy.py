@@ -352,12 +352,16 @@ def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     return checkpoint
 
 
+INFERENCE_ONLY = ("sampler", "num_inference_steps")  # may differ: chosen when acting
+
+
 def check_compatible(checkpoint: dict, config: PolicyConfig) -> None:
-    """Raise naming every field where a checkpoint's config differs from ``config``."""
+    """Raise naming every field where a checkpoint's config differs from ``config`` (observation
+    type, horizons, architecture); the sampler and its number of steps may differ."""
     saved = checkpoint["config"]
     wanted = config.to_dict()
     diffs = [f"{k}: checkpoint {saved.get(k)!r} vs requested {v!r}"
-             for k, v in wanted.items() if saved.get(k) != v]
+             for k, v in wanted.items() if saved.get(k) != v and k not in INFERENCE_ONLY]
     if diffs:
         raise ValueError("checkpoint does not match the requested policy: " + "; ".join(diffs))
 

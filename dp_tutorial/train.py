@@ -34,7 +34,13 @@ from dp_tutorial.dataset import (
     collate_stacked,
     make_dataloader,
 )
-from dp_tutorial.policy import DiffusionPolicy, PolicyConfig, ema_copy, read_checkpoint
+from dp_tutorial.policy import (
+    DiffusionPolicy,
+    PolicyConfig,
+    check_compatible,
+    ema_copy,
+    read_checkpoint,
+)
 
 PRESETS = ("tiny", "cpu", "paper")
 CHECKPOINT = "last.pt"
@@ -270,6 +276,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False,
     prepare_run_dir(out, resume, overwrite)
     checkpoint = read_checkpoint(out / CHECKPOINT) if resume else None
     if checkpoint is not None:
+        check_compatible(checkpoint, cfg.policy)  # e.g. --obs image on a keypoints run
         saved = TrainConfig(**{**checkpoint["train_config"], "policy": checkpoint["config"]})
         cfg = dataclasses.replace(saved, epochs=cfg.epochs, out=str(out))  # --epochs may extend
 

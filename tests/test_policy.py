@@ -131,6 +131,11 @@ def test_checkpoint_of_another_kind_is_refused_by_name(keypoint_policy, tmp_path
     path = keypoint_policy.save(tmp_path / "policy.pt")
     with pytest.raises(ValueError, match="obs_type: checkpoint 'keypoints' vs requested 'state'"):
         DiffusionPolicy.load(path, expected=PolicyConfig(obs_type="state", **TINY))
+    # The sampler is chosen when acting: it may differ.
+    sampling = PolicyConfig(
+        obs_type="keypoints", sampler="ddpm", **{**TINY, "num_inference_steps": 7}
+    )
+    DiffusionPolicy.load(path, expected=sampling)
     wider = {**TINY, "down_dims": (32, 64, 128)}
     with pytest.raises(ValueError, match="down_dims"):
         DiffusionPolicy.load(path, expected=PolicyConfig(obs_type="keypoints", **wider))

@@ -71,6 +71,13 @@ def test_existing_run_is_refused_unless_resume_or_overwrite(tiny):
     assert train(cfg, overwrite=True, progress=False)[-1]["epoch"] == 1
 
 
+def test_resume_with_another_observation_type_names_the_mismatch(tiny):
+    cfg = tiny(epochs=1)
+    train(cfg, progress=False)
+    with pytest.raises(ValueError, match="obs_type: checkpoint 'keypoints' vs requested 'state'"):
+        train(make_config("tiny", "state", cfg.out, data=cfg.data), resume=True, progress=False)
+
+
 def test_resume_without_checkpoint_is_a_clear_error(tiny):
     with pytest.raises(FileNotFoundError, match="--resume: no checkpoint"):
         train(tiny("never"), resume=True, progress=False)
