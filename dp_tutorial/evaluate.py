@@ -67,7 +67,8 @@ def stack_history(histories: list[deque], obs_type: str):
 
 
 def run_episodes(policy: DiffusionPolicy, seeds: list[int], cfg: EvalConfig,
-                 record: set[int], generator: torch.Generator, on_step=None) -> tuple[list, dict]:
+                 record: set[int], generator: torch.Generator,
+                 on_episode_done=None) -> tuple[list, dict]:
     """Roll out one environment per seed together; return per-episode results and videos."""
     pcfg = policy.config
     envs = [PushTEnv(obs_type=pcfg.obs_type, legacy=cfg.legacy) for _ in seeds]
@@ -95,13 +96,13 @@ def run_episodes(policy: DiffusionPolicy, seeds: list[int], cfg: EvalConfig,
                 result["success"] |= bool(terminated)
                 if result["seed"] in frames:
                     frames[result["seed"]].append(env.render())
-                if terminated or truncated or result["steps"] >= cfg.max_steps:
+                finished = terminated or truncated or result["steps"] >= cfg.max_steps
+                if finished:
                     break
-            else:
+            if not finished:
                 still_active.append(i)
-                continue
-            if on_step:
-                on_step(1)
+            elif on_episode_done:
+                on_episode_done(1)
         active = still_active
     for env in envs:
         env.close()
@@ -122,7 +123,7 @@ def evaluate(policy: DiffusionPolicy, cfg: EvalConfig | None = None, out: str | 
     with tqdm(total=len(seeds), desc="episodes", disable=not progress) as bar:
         for group in groups:
             group_results, group_frames = run_episodes(policy, group, cfg, record, generator,
-                                                       on_step=bar.update)
+                                                       on_episode_done=bar.update)
             results += group_results
             frames.update(group_frames)
     seconds = time.perf_counter() - started
@@ -130,10 +131,10 @@ def evaluate(policy: DiffusionPolicy, cfg: EvalConfig | None = None, out: str | 
         "mean_max_reward": float(np.mean([r["max_reward"] for r in results])),
         "success_rate": float(np.mean([r["success"] for r in results])),
         "episodes": results,
-        "num_inference_steps": cfg.num_inference_steps or (
-            policy.noise_scheduler.config.num_train_timesteps
-            if (cfg.sampler or policy.config.sampler) == "ddpm"
-            else policy.config.num_inference_steps),
+        # The sampler predict_action used, so its defaults are decided in one place.
+        "num_inference_steps": len(
+            policy.make_sampler(cfg.num_inference_steps, cfg.sampler).timesteps
+        ),
         "sampler": cfg.sampler or policy.config.sampler,
         "seconds": seconds,
         "config": dataclasses.asdict(cfg),
