@@ -5,7 +5,9 @@
 1. Peak resident memory (``ru_maxrss``) of a fresh process that builds ``PushTImageDataset`` on the
    whole recording, next to one that only imports torch and the module (the floor).
 2. Samples/s at batch 64, single process: per-sample ``__getitem__`` + ``default_collate`` (what a
-   plain Dataset does) against ``make_dataloader``'s one ``__getitems__`` gather per batch.
+   plain Dataset does) against ``make_dataloader``'s one ``__getitems__`` gather per batch, with
+   float32 frames in [0, 1] (the default) and with uint8 frames (``image_dtype=torch.uint8``,
+   what ``train.py`` uses: the policy converts them on its device).
 
 ``--threads`` (default 1) sets torch's intra-op threads for the timing, as in DataLoader workers:
 on a busy shared machine, torch's pool turns each small ``default_collate`` stack into a stall
@@ -89,14 +91,19 @@ def main() -> None:
         ),
         "batched __getitems__ (make_dataloader)": make_dataloader(dataset, args.batch_size),
     }
+    # The same gather handing on uint8 frames, as train.py does: the policy converts them on its
+    # device (free on a GPU, and 4x fewer bytes to pin and copy there).
+    stored = PushTImageDataset(path, image_dtype=torch.uint8)
+    loaders["batched, uint8 frames (what train.py uses)"] = make_dataloader(stored, args.batch_size)
     rates = {name: samples_per_second(loader, args.batches) for name, loader in loaders.items()}
     for name, rate in rates.items():
         print(
             f"{name:42s} {rate:7.0f} samples/s  (batch {args.batch_size}, 0 workers, "
             f"{args.threads} torch threads)"
         )
-    baseline, batched = rates.values()
-    print(f"speed-up: {batched / baseline:.1f}x")
+    baseline, batched, uint8 = rates.values()
+    print(f"speed-up: {batched / baseline:.1f}x with float32 frames, "
+          f"{uint8 / baseline:.1f}x with uint8 frames")
 
 
 if __name__ == "__main__":

@@ -580,8 +580,10 @@ class PushTImageDataset(_PushTWindows):
     to [-1, 1] with ``.stats = {"agent_pos": ..., "action": ...}``.
 
     The frames stay in memory as uint8 CHW (``.frames``, 0.7 GB for the whole set instead of
-    2.8 GB as float32) and become float per batch. Episode subset and split as in
-    ``PushTStateDataset``.
+    2.8 GB as float32) and become float per batch. ``image_dtype=torch.uint8`` hands batches on
+    as stored (0..255) for the model to convert on its own device: 4x fewer bytes to gather
+    and to copy to a GPU, and the conversion is free there (``DiffusionPolicy`` accepts both).
+    Episode subset and split as in ``PushTStateDataset``.
     """
 
     def __init__(
@@ -595,7 +597,12 @@ class PushTImageDataset(_PushTWindows):
         split: str = "train",
         seed: int = 0,
         stats: Mapping | None = None,
+        image_dtype: torch.dtype = torch.float32,
     ):
+        if image_dtype not in (torch.float32, torch.uint8):
+            raise ValueError(f"image_dtype must be torch.float32 (0..1) or torch.uint8 (0..255), "
+                             f"got {image_dtype!r}")
+        self.image_dtype = image_dtype
         horizons = Horizons(pred_horizon, obs_horizon, action_horizon)
         root = self._setup(path, horizons, max_episodes, val_ratio, split, seed)
         agent_pos = self._read(root, "data/state")[:, :2]  # (F, 2)
@@ -607,15 +614,21 @@ class PushTImageDataset(_PushTWindows):
         # per-thread malloc arenas, on top of the 0.7 GB of frames.
         with zarr.config.set({"threading.max_workers": 1}):
             self.frames = read_frames_uint8(root["data/img"], self.frame_index)  # (F, 3, 96, 96)
+        self._frames = torch.from_numpy(self.frames)  # shares memory
 
     def _fetch(self, rows: np.ndarray) -> dict[str, torch.Tensor]:
         """``rows`` ``(B, T)`` -> ``image (B, To, 3, 96, 96)``, ``agent_pos (B, To, 2)``,
         ``action (B, T, 2)``."""
         observed = rows[:, : self.horizons.obs_horizon]  # (B, To)
-        frames = torch.from_numpy(self.frames[observed])  # (B, To, 3, H, W) uint8 gather
+        flat = torch.from_numpy(observed.reshape(-1))
+        frames = self._frames.index_select(0, flat)  # (B*To, 3, H, W) uint8, 2x numpy's gather
+        frames = frames.view(*observed.shape, *frames.shape[1:])  # (B, To, 3, H, W)
+        if self.image_dtype == torch.float32:
+            # torch splits the conversion over its threads; div_ (not mul_ by 1/255) keeps it
+            # bit-equal to the environment's `/ 255`.
+            frames = frames.to(torch.float32).div_(255.0)
         return {
-            # torch splits the float conversion over its threads (2x faster on 2 cores).
-            "image": frames.to(torch.float32).div_(255.0),  # exact: 255 -> 1.0
+            "image": frames,
             "agent_pos": torch.from_numpy(self.agent_pos[observed]),  # (B, To, 2)
             "action": torch.from_numpy(self.action[rows]),  # (B, T, 2)
         }

@@ -19,8 +19,13 @@ every episode's recorded actions from its recorded first state:
   Adding the shapes at the start state (not at a default pose, then moving them, as the
   original did) is what makes 186 exact: that way 203 episodes replay, otherwise 202.
 - Block keypoints (``data/keypoint``) are a rigid copy of the state: median error 4e-4 px,
-  25,640 of 25,650 frames within 1 px. The other 10 are episode starts whose recorded
-  keypoints sit between state t and t+1 (a recording artefact, up to 2.2 px).
+  25,640 of 25,650 frames within 1 px. The other 10 (up to 2.2 px) are the first or second
+  frame of 9 episodes that start with the agent touching the T. Their recorded keypoints match
+  the block one physics step (0.01 s) *later* than the recorded state, to 0.07-0.19 px on the
+  8 first frames: the keypoints were read after the pending push from the reset had moved the
+  block, and the state before. A keypoint computed from the state cannot follow that.
+- ``info["n_contacts"]`` is the original's contact points per physics step, rounded up
+  (ceil(sum / 10)); it equals the record's ``n_contacts`` on 97% of replayed frames.
 - Rendering recorded states gives 96 x 96 frames within a mean absolute difference of about
   0.1 (0..255 scale) of ``data/img``.
 """
@@ -332,9 +337,13 @@ class PushTPhysics:
         self.space.step(DT)  # let the placement take effect (resolves any initial overlap)
 
     def _count_contacts(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
-        # Summed over the step's 10 physics steps, as the original code does. (The dataset's
-        # `n_contacts` equals the count of the *last* physics step on 95% of frames instead.)
-        self.n_contacts += _contact_count(arbiter)
+        self.n_contacts += _contact_count(arbiter)  # summed over one control period
+
+    @property
+    def contacts_per_step(self) -> int:
+        """Contact points per physics step over the last control period, rounded up: the
+        original's ``ceil(sum / 10)``, which is what the dataset's ``n_contacts`` records."""
+        return -(-self.n_contacts // SUBSTEPS)
 
     def step(self, target_x: float, target_y: float) -> int:
         """Track the target for one control period (10 physics steps); return contact points.
@@ -478,7 +487,7 @@ class PushTEnv(gym.Env):
             "vel_agent": np.array(physics.agent.velocity),
             "block_pose": block_pose,
             "goal_pose": np.array(GOAL_POSE),
-            "n_contacts": physics.n_contacts,
+            "n_contacts": physics.contacts_per_step,
             "coverage": cover,
             "is_success": cover > SUCCESS_COVERAGE,
         }

@@ -203,6 +203,8 @@ class DiffusionPolicy(nn.Module):
         if self.config.obs_type != "image":
             return nobs["obs"].flatten(start_dim=1)  # (B, To, D) -> (B, To*D)
         image = nobs["image"]
+        if image.dtype == torch.uint8:  # frames as stored (0..255): to [0, 1] on this device
+            image = image.to(torch.float32).div_(255.0)
         batch, horizon = image.shape[:2]
         features = self.obs_encoder(image.flatten(0, 1) * self.config.image_scale)  # (B*To, F)
         features = features.reshape(batch, horizon, -1)  # (B, To, F)

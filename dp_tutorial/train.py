@@ -151,6 +151,9 @@ def build_datasets(cfg: TrainConfig):
         action_horizon=pcfg.action_horizon, max_episodes=cfg.max_episodes, seed=cfg.seed,
     )
     if cfg.obs_type == "image":
+        # Frames travel as uint8 (4x fewer bytes to gather, pin and copy); the policy converts
+        # them on its device.
+        common["image_dtype"] = torch.uint8
         train_set = PushTImageDataset(cfg.data, val_ratio=cfg.val_ratio, split="train", **common)
         make_val = lambda: PushTImageDataset(  # noqa: E731
             cfg.data, val_ratio=cfg.val_ratio, split="val", stats=train_set.stats, **common

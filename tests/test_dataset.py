@@ -507,6 +507,18 @@ def test_real_image_items_are_unit_scale_chw(pusht_arrays, pusht_img, zarr_zip):
         np.testing.assert_allclose(agent, pusht_arrays["state"][frames, :2], atol=1e-3)
 
 
+def test_uint8_batches_are_the_stored_frames(zarr_dir):
+    as_float = PushTImageDataset(zarr_dir, max_episodes=2)
+    as_uint8 = PushTImageDataset(zarr_dir, max_episodes=2, image_dtype=torch.uint8)
+    rows = [3, 77, len(as_float) - 1]
+    stored, scaled = as_uint8.__getitems__(rows).stacked, as_float.__getitems__(rows).stacked
+    assert stored["image"].dtype == torch.uint8 and stored["image"].shape == (3, 2, 3, 96, 96)
+    torch.testing.assert_close(stored["image"].float() / 255.0, scaled["image"], rtol=0, atol=0)
+    torch.testing.assert_close(stored["action"], scaled["action"])
+    with pytest.raises(ValueError, match="image_dtype must be .*got torch.float16"):
+        PushTImageDataset(zarr_dir, max_episodes=1, image_dtype=torch.float16)
+
+
 def test_real_dataloader_with_workers_shuffles_reproducibly(zarr_dir):
     ds = PushTImageDataset(zarr_dir, max_episodes=2)
 

@@ -23,13 +23,21 @@ def _episodes(arrays):
 def test_replay_reproduces_recorded_states(pusht_arrays):
     """Recorded actions from the recorded first state give back the recorded states."""
     state, action = pusht_arrays["state"], pusht_arrays["action"]
-    env, errors = PushTEnv(), []
+    recorded_contacts = pusht_arrays["n_contacts"][:, 0]
+    env, errors, contacts_agree = PushTEnv(), [], []
     for start, end in _episodes(pusht_arrays):
-        obs, _ = env.reset(options={"reset_to_state": state[start]})
+        obs, info = env.reset(options={"reset_to_state": state[start]})
         np.testing.assert_allclose(obs[:4], state[start, :4], atol=1e-4)  # placed where asked
-        replayed = np.stack([env.step(a)[0] for a in action[start : end - 1]])  # (T - 1, 5)
+        steps = [env.step(a) for a in action[start : end - 1]]
+        replayed = np.stack([s[0] for s in steps])  # (T - 1, 5)
         errors.append(np.abs(replayed[:, :4] - state[start + 1 : end, :4]).max())
+        contacts = [info["n_contacts"]] + [s[4]["n_contacts"] for s in steps]
+        contacts_agree.append(np.equal(contacts, recorded_contacts[start:end]))
     errors = np.array(errors)
+    # n_contacts is the original's ceil(contact points / 10 physics steps): it agrees with the
+    # record on 97% of frames (24,806 of 25,581 outside episode 50), and differs only at the
+    # first or last step of a contact.
+    assert np.concatenate(contacts_agree).mean() > 0.96
     assert len(errors) == 206
     assert np.sum(errors < 0.01) >= 200, np.sort(errors)[-8:]
     # Issue 2 asks all 206 within 1 px; episode 50 cannot be (see env.py's docstring): it starts

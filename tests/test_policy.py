@@ -114,6 +114,18 @@ def test_image_policy_encodes_both_frames_and_agent_pos():
         policy.predict_action({"image": obs["image"]})
 
 
+def test_image_loss_is_the_same_for_uint8_and_float_frames():
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(PolicyConfig(obs_type="image", **TINY), image_stats()).eval()
+    frames = torch.randint(0, 256, (4, 2, 3, 96, 96), dtype=torch.uint8)
+    batch = {"agent_pos": torch.rand(4, 2, 2) * 2 - 1, "action": torch.rand(4, 16, 2) * 2 - 1}
+    losses = []
+    for image in (frames, frames.float() / 255.0):
+        torch.manual_seed(1)  # same noise and timesteps
+        losses.append(policy.compute_loss({**batch, "image": image}))
+    torch.testing.assert_close(losses[0], losses[1], rtol=0, atol=0)
+
+
 def test_save_load_round_trip_is_safe_and_exact(keypoint_policy, tmp_path):
     path = keypoint_policy.save(tmp_path / "ckpt" / "policy.pt", epoch=3, step=42)
     assert sorted(p.name for p in path.parent.iterdir()) == ["policy.pt"]  # no temp file left
