@@ -7,17 +7,18 @@ shapely, cv2 and gymnasium, so it can be copied alone.
 
 Faithful to the released demonstrations (``pusht_cchi_v7_replay.zarr``), measured by replaying
 every episode's recorded actions from its recorded first state:
-- 203 of 206 episodes reproduce ``data/state`` within 0.001 px over their whole length, 204
-  within 0.01 px, 205 within 1 px. Episode 78 drifts to 0.0012 px and episode 107 to 0.17 px:
-  they are chaotic (moving the start by 1e-5 px, below float32 resolution at these magnitudes,
-  changes episode 107's error to 2-30 px), so the float32 record cannot pin them down.
-  Episode 50 (9.8 px) starts with the agent 14-16 px deep inside *both* boxes of the T; how
-  Chipmunk pushes it out depends on the order in which it solves the two contacts, which comes
-  from the collision-pair history before the recording began, not from the state. Adding the
-  stem before the bar reproduces episode 50 exactly but breaks episode 186 (15.8 px), which
-  starts the same way; none of the 24 orders of adding walls, agent, bar and stem fits both.
-  Adding the shapes at the start state (not at a default pose, then moving them, as the
-  original did) is what makes 186 exact: that way 203 episodes replay, otherwise 202.
+- Up to pymunk 7.3 (tested: 6.2.1, 7.3.0) 204 of 206 episodes reproduce ``data/state`` within
+  0.001 px over their whole length, 205 within 0.01 px and all 206 within 1 px. Episodes 78
+  (0.0012 px) and 107 (0.17 px) are chaotic: moving the start by 1e-5 px, below float32
+  resolution at these magnitudes, changes 107's error to 2-30 px, so the float32 record cannot
+  pin them down. Episodes 50 and 186 start with the agent deep inside *both* boxes of the T, and
+  how Chipmunk pushes it out depends on which of the two contacts it solves first, which comes
+  from the collision tree's history: adding the shapes at the original's default poses and then
+  moving them (as the original did) reproduces both exactly.
+- pymunk 7.4 (Munk2D 2.4) files the moved shapes differently, so that history no longer gives
+  the recorded order. There adding the shapes at the start state fits best: 203 within 0.001 px,
+  204 within 0.01 px, 205 within 1 px; episode 50 misses by 9.8 px (none of the 24 orders of
+  adding walls, agent, bar and stem, nor reindexing, fits both 50 and 186).
 - Block keypoints (``data/keypoint``) are a rigid copy of the state: median error 4e-4 px,
   25,640 of 25,650 frames within 1 px. The other 10 (up to 2.2 px) are the first or second
   frame of 9 episodes that start with the agent touching the T. Their recorded keypoints match
@@ -78,6 +79,12 @@ TEE_CENTER_OF_GRAVITY = (0.0, 45.0)
 # lives on shapes). With friction 1 on the shapes none of 21 sampled episodes replays (median
 # error 28 px); with 0, all but one of them replay within 0.01 px.
 FRICTION = 0.0
+
+# Where the original built the agent and the T before moving them to the start state. Up to
+# pymunk 7.3, building there first is what replays all 206 demonstrations; pymunk 7.4 (Munk2D
+# 2.4) files the moved shapes differently, and there building at the start state fits best.
+DEFAULT_AGENT_XY, DEFAULT_BLOCK_XY = (256.0, 400.0), (256.0, 300.0)
+BUILD_AT_DEFAULT_POSES = tuple(int(v) for v in pymunk.version.split(".")[:2]) < (7, 4)
 
 GOAL_POSE = (256.0, 256.0, math.pi / 4)  # x, y, angle of the T's body origin
 SUCCESS_COVERAGE = 0.95  # terminated above this; reward = clip(coverage / 0.95, 0, 1)
@@ -311,14 +318,33 @@ class PushTPhysics:
         self.space.damping = 0.0  # velocities vanish unless pushed: quasi-static pushing
         walls = [pymunk.Segment(self.space.static_body, a, b, WALL_RADIUS) for a, b in WALLS]
         self.space.add(*walls)
-
         self.agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-        self.agent.position = (float(state[0]), float(state[1]))
         agent_shape = pymunk.Circle(self.agent, AGENT_RADIUS)
-
         self.block = pymunk.Body(TEE_MASS, TEE_MOMENT)
         tee_shapes = [pymunk.Poly(self.block, box) for box in (TEE_BAR, TEE_STEM)]
         self.block.center_of_gravity = TEE_CENTER_OF_GRAVITY
+        for shape in (*walls, agent_shape, *tee_shapes):
+            shape.friction = FRICTION
+        # Added walls, agent, bar, stem: the order (and, below, where) decides which contact
+        # Chipmunk solves first when the agent starts inside the T (module docstring).
+        bodies_and_shapes = (self.agent, agent_shape, self.block, *tee_shapes)
+        if BUILD_AT_DEFAULT_POSES:  # as the original: add at its default poses, then move
+            self.agent.position, self.block.position = DEFAULT_AGENT_XY, DEFAULT_BLOCK_XY
+            self.space.add(*bodies_and_shapes)
+            self._place(state, legacy)
+        else:
+            self._place(state, legacy)
+            self.space.add(*bodies_and_shapes)
+
+        self.n_contacts = 0
+        if hasattr(self.space, "on_collision"):  # pymunk 7
+            self.space.on_collision(post_solve=self._count_contacts)
+        else:  # pymunk 6: every shape has collision type 0
+            self.space.add_collision_handler(0, 0).post_solve = self._count_contacts
+        self.space.step(DT)  # let the placement take effect (resolves any initial overlap)
+
+    def _place(self, state, legacy: bool) -> None:
+        self.agent.position = (float(state[0]), float(state[1]))
         position, angle = (float(state[2]), float(state[3])), float(state[4])
         if legacy:  # position at angle 0, then rotate about the CoG: the origin moves away
             self.block.position = position
@@ -326,15 +352,6 @@ class PushTPhysics:
         else:  # rotate first, then place: the origin lands on (x, y)
             self.block.angle = angle
             self.block.position = position
-        for shape in (*self.space.shapes, agent_shape, *tee_shapes):
-            shape.friction = FRICTION
-        # Shapes are added (and so indexed) at the start state, walls then agent then bar, stem:
-        # the order decides which contact Chipmunk solves first when the agent starts inside the T.
-        self.space.add(self.agent, agent_shape, self.block, *tee_shapes)
-
-        self.n_contacts = 0
-        self.space.on_collision(post_solve=self._count_contacts)
-        self.space.step(DT)  # let the placement take effect (resolves any initial overlap)
 
     def _count_contacts(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
         self.n_contacts += _contact_count(arbiter)  # summed over one control period

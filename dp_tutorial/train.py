@@ -293,14 +293,17 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False,
     if device.type == "cuda" and cfg.obs_type == "image":
         policy = policy.to(memory_format=torch.channels_last)
     ema_policy = ema_copy(policy)
+    # fused: one kernel over all parameters instead of a loop over 148 tensors (21.7 -> 6.0 ms a
+    # step for the cpu preset's UNet on this CPU); CPU and CUDA have it.
+    fused = True if device.type in ("cpu", "cuda") else None
     optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, betas=cfg.betas,
-                                  weight_decay=cfg.weight_decay)
+                                  weight_decay=cfg.weight_decay, fused=fused)
     steps_per_epoch = math.ceil(len(train_set) / cfg.batch_size)
     lr_scheduler = get_scheduler("cosine", optimizer=optimizer,
                                  num_warmup_steps=cfg.warmup_steps,
                                  num_training_steps=steps_per_epoch * cfg.epochs)
     ema = EMAModel(policy.parameters(), decay=cfg.ema_max_decay, use_ema_warmup=True,
-                   power=cfg.ema_power)
+                   power=cfg.ema_power, foreach=True)  # foreach: 8.6 -> 5.9 ms a step here
 
     start_epoch, skip_batches, global_step = 0, 0, 0
     partial = {"loss_sum": 0.0, "count": 0}

@@ -40,10 +40,11 @@ def test_replay_reproduces_recorded_states(pusht_arrays):
     assert np.concatenate(contacts_agree).mean() > 0.96
     assert len(errors) == 206
     assert np.sum(errors < 0.01) >= 200, np.sort(errors)[-8:]
-    # Issue 2 asks all 206 within 1 px; episode 50 cannot be (see env.py's docstring): it starts
-    # with the agent deep inside both boxes of the T and its record depends on solver history.
-    assert np.sum(errors < 1.0) >= 205, np.flatnonzero(errors >= 1.0)
-    assert set(np.flatnonzero(errors >= 1.0)) <= {50}
+    if pusht.BUILD_AT_DEFAULT_POSES:  # pymunk <= 7.3: the original's build order replays all
+        assert np.sum(errors < 0.001) >= 204, np.sort(errors)[-8:]
+        assert np.all(errors < 1.0), np.flatnonzero(errors >= 1.0)
+    else:  # pymunk 7.4 solves episode 50's first contacts in another order (env.py's docstring)
+        assert set(np.flatnonzero(errors >= 1.0)) <= {50}
 
 
 def test_keypoints_match_recorded_keypoints(pusht_arrays):
