@@ -111,18 +111,19 @@ def make_config(preset: str, obs_type: str, out: str, **overrides) -> TrainConfi
     elif preset == "cpu":  # the best policy this 2-core machine trains in 30 minutes (README)
         # Measured here (keypoints, 2 threads): a (64, 128, 256) UNet (4.2M parameters) trains
         # at 270 samples/s at batch 64, 316 at 128, 339 at 256; wider ones are 2-4x slower.
-        # In a fixed time more optimizer steps beat bigger batches, so batch 64: 17 epochs of
-        # the 206 demonstrations are 26-27 minutes (6,324 steps). So few steps want a larger
-        # learning rate than the paper's 1e-4 (tuned for thousands of epochs): 5e-4 reached a
-        # lower validation loss by epoch 10 than 1e-4 by epoch 17, and lifted DDIM-10 success on
-        # the 50 paper seeds from 16% to 40% (README, Results). DDPM-100 sampling is the
-        # default: on this briefly trained network it beats DDIM-10 (0.947 vs 0.927 mean max
-        # reward, 44% vs 40% success), for 10x the network calls.
+        # In a fixed time more optimizer steps beat bigger batches, so batch 64: with the fused
+        # AdamW an epoch of the 206 demonstrations is ~88 s, so 19 epochs (7,068 steps) fit in
+        # 30 minutes. So few steps want a larger learning rate than the paper's 1e-4 (tuned for
+        # thousands of epochs): 5e-4 reached a lower validation loss by epoch 10 than 1e-4 by
+        # epoch 17 and lifted success on the paper seeds from 10-16% to 40-44%; 1e-3 was worse
+        # again (README, Results). DDPM-100 sampling is the default; on this briefly trained
+        # network it and DDIM-10 are within noise of each other (success 42% and 41% over 150
+        # episodes), and DDPM-100 scored higher on the first 17-epoch run (0.947 vs 0.927).
         policy = PolicyConfig(
             obs_type=obs_type, down_dims=(64, 128, 256), diffusion_step_embed_dim=64,
             sampler="ddpm", num_inference_steps=100,
         )
-        settings = dict(epochs=17, batch_size=64, lr=5e-4, save_every=2)
+        settings = dict(epochs=19, batch_size=64, lr=5e-4, save_every=2)
     else:  # the Colab's sizes
         policy = PolicyConfig(obs_type=obs_type, crop_shape=None)
         settings = dict(epochs=100, batch_size=64 if image else 256, save_every=10)
