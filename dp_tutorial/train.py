@@ -117,8 +117,8 @@ def make_config(preset: str, obs_type: str, out: str, **overrides) -> TrainConfi
         # thousands of epochs): 5e-4 reached a lower validation loss by epoch 10 than 1e-4 by
         # epoch 17 and lifted success on the paper seeds from 10-16% to 40-44%; 1e-3 was worse
         # again (README, Results). DDPM-100 sampling is the default; on this briefly trained
-        # network it and DDIM-10 are within noise of each other (success 42% and 41% over 150
-        # episodes), and DDPM-100 scored higher on the first 17-epoch run (0.947 vs 0.927).
+        # network it matches DDIM-10 on success (36% and 34% over 200 episodes) and scores
+        # higher (0.954 against 0.927).
         policy = PolicyConfig(
             obs_type=obs_type, down_dims=(64, 128, 256), diffusion_step_embed_dim=64,
             sampler="ddpm", num_inference_steps=100,
