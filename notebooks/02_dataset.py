@@ -176,8 +176,10 @@ plt.show()
 #
 # The image dataset keeps the frames as uint8 in memory (0.7 GB for the whole set; 2.8 GB as
 # float32) and converts each batch to float in [0, 1]. `make_dataloader` fetches a whole batch
-# with one `__getitems__` call: a numpy gather over precomputed frame indices, several times
-# faster than assembling 64 samples one by one.
+# with one `__getitems__` call: one gather over precomputed frame indices, several times
+# faster than assembling 64 samples one by one. With `image_dtype=torch.uint8` the batch keeps
+# the stored 0..255 bytes and the policy converts them on its own device, as `train.py` does:
+# a quarter of the bytes to copy to a GPU, where the conversion costs nothing.
 #
 # Below, each panel is the newest observed frame of one window. Drawn over it: the 16 predicted
 # actions (targets of the agent, scaled from the 512-pixel workspace to the 96-pixel image),
