@@ -15,6 +15,7 @@ on a busy shared machine, torch's pool turns each small ``default_collate`` stac
 """
 
 import argparse
+import copy
 import subprocess
 import sys
 import time
@@ -93,7 +94,8 @@ def main() -> None:
     }
     # The same gather handing on uint8 frames, as train.py does: the policy converts them on its
     # device (free on a GPU, and 4x fewer bytes to pin and copy there).
-    stored = PushTImageDataset(path, image_dtype=torch.uint8)
+    stored = copy.copy(dataset)  # shares the frames: no second decode of the store
+    stored.image_dtype = torch.uint8
     loaders["batched, uint8 frames (what train.py uses)"] = make_dataloader(stored, args.batch_size)
     rates = {name: samples_per_second(loader, args.batches) for name, loader in loaders.items()}
     for name, rate in rates.items():

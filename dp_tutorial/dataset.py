@@ -614,14 +614,14 @@ class PushTImageDataset(_PushTWindows):
         # per-thread malloc arenas, on top of the 0.7 GB of frames.
         with zarr.config.set({"threading.max_workers": 1}):
             self.frames = read_frames_uint8(root["data/img"], self.frame_index)  # (F, 3, 96, 96)
-        self._frames = torch.from_numpy(self.frames)  # shares memory
 
     def _fetch(self, rows: np.ndarray) -> dict[str, torch.Tensor]:
         """``rows`` ``(B, T)`` -> ``image (B, To, 3, 96, 96)``, ``agent_pos (B, To, 2)``,
         ``action (B, T, 2)``."""
         observed = rows[:, : self.horizons.obs_horizon]  # (B, To)
         flat = torch.from_numpy(observed.reshape(-1))
-        frames = self._frames.index_select(0, flat)  # (B*To, 3, H, W) uint8, 2x numpy's gather
+        # A torch view of the uint8 frames (no copy); index_select gathers 2x faster than numpy.
+        frames = torch.from_numpy(self.frames).index_select(0, flat)  # (B*To, 3, H, W) uint8
         frames = frames.view(*observed.shape, *frames.shape[1:])  # (B, To, 3, H, W)
         if self.image_dtype == torch.float32:
             # torch splits the conversion over its threads; div_ (not mul_ by 1/255) keeps it
