@@ -1,4 +1,5 @@
-"""Latency of one action chunk at batch 1: a Colab-style loop vs `DiffusionPolicy.predict_action`.
+"""Latency of one action chunk at batch 1: a Colab-style loop vs `DiffusionPolicy.predict_action`,
+in fp32 and with the int8 UNet of `DiffusionPolicy.to_int8()`.
 
     python benchmarks/bench_inference.py            # paper-size image policy and the cpu preset
     python benchmarks/bench_inference.py --quick    # fewer repeats
@@ -55,7 +56,7 @@ def colab_style(policy: DiffusionPolicy, obs, scheduler) -> torch.Tensor:
 
 
 def median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up: allocator, oneDNN primitives
+    fn()  # warm-up: allocator, oneDNN primitives, the int8 trace for this shape
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
@@ -66,6 +67,7 @@ def median_ms(fn, repeats: int) -> float:
 
 def bench(name: str, policy: DiffusionPolicy, repeats: int) -> list[str]:
     obs = observation(policy.config)
+    int8 = policy.to_int8()
     rows = []
     ddpm = DDPMScheduler.from_config(policy.noise_scheduler.config)
     for sampler, steps in (("ddpm", 100), ("ddim", 5), ("ddim", 10), ("ddim", 16)):
@@ -79,8 +81,10 @@ def bench(name: str, policy: DiffusionPolicy, repeats: int) -> list[str]:
         before = median_ms(lambda ref=reference: colab_style(policy, obs, ref), reps)
         after = median_ms(lambda s=sampler, k=steps: policy.predict_action(
             obs, num_inference_steps=k, sampler=s), reps)
+        after_int8 = median_ms(lambda s=sampler, k=steps: int8.predict_action(
+            obs, num_inference_steps=k, sampler=s), reps)
         rows.append(f"| {name} | {sampler.upper()}-{steps} | {before:.0f} | {after:.0f} | "
-                    f"{before / after:.1f}x |")
+                    f"{after_int8:.0f} | {before / after_int8:.1f}x |")
         print(rows[-1], flush=True)
     return rows
 
@@ -92,8 +96,9 @@ def main() -> None:
     repeats = 3 if args.quick else 10
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads\n")
-    print("| policy | sampler | Colab-style loop (ms) | predict_action (ms) | speed-up |")
-    print("|---|---|---|---|---|")
+    print("| policy | sampler | Colab-style loop (ms) | predict_action fp32 (ms) | "
+          "predict_action int8 (ms) | speed-up (int8) |")
+    print("|---|---|---|---|---|---|")
     paper = DiffusionPolicy(PolicyConfig(obs_type="image"), stats_for("image")).eval()
     bench("paper image (ResNet-18 + 80M UNet)", paper, repeats)
     cpu_cfg = make_config("cpu", "keypoints", "unused").policy

@@ -136,6 +136,7 @@ def evaluate(policy: DiffusionPolicy, cfg: EvalConfig | None = None, out: str | 
             policy.make_sampler(cfg.num_inference_steps, cfg.sampler).timesteps
         ),
         "sampler": cfg.sampler or policy.config.sampler,
+        "int8": policy.is_int8,
         "seconds": seconds,
         "config": dataclasses.asdict(cfg),
     }
@@ -173,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="one environment at a time (to measure what batching buys)")
     parser.add_argument("--seed", type=int, default=0, help="diffusion noise seed")
     parser.add_argument("--raw", action="store_true", help="use raw instead of EMA weights")
+    parser.add_argument("--int8", action="store_true",
+                        help="run the UNet with int8 weights (CPU only; faster at small batches)")
     parser.add_argument("--device", help="cuda, mps or cpu (default: CUDA if available)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -183,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
                          seed=args.seed)
         device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
         policy = DiffusionPolicy.load(args.ckpt, use_ema=not args.raw).to(device)
+        if args.int8:
+            policy = policy.to_int8()
         metrics = evaluate(policy, cfg, out=args.out, progress=not args.no_progress)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -3,8 +3,8 @@ schedule put together (Chi et al., 2023, Sec. 3 and 4: the CNN-based policy).
 
 Reading order: `PolicyConfig` (every size and why), the helpers that turn raw observations into a
 condition vector, then `DiffusionPolicy` with its three jobs -- `compute_loss` for training,
-`predict_action` for acting, `save`/`load` for checkpoints -- and last the loader for the
-published Colab weights.
+`predict_action` for acting, `save`/`load` for checkpoints -- then the int8 copy of the UNet
+for fast CPU inference (`to_int8`), and last the loader for the published Colab weights.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import copy
 import dataclasses
 import os
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -131,6 +132,8 @@ class DiffusionPolicy(nn.Module):
     ``stats`` holds the dataset's min/max per key: ``{"obs"|"agent_pos": .., "action": ..}``, each
     ``{"min": (D,), "max": (D,)}``.
     """
+
+    is_int8 = False  # True on the inference copies that to_int8() makes
 
     def __init__(self, config: PolicyConfig, stats: dict):
         super().__init__()
@@ -298,6 +301,26 @@ class DiffusionPolicy(nn.Module):
             out["trajectory"] = unnormalize_data(stacked, self.stats["action"])
         return out
 
+    def to_int8(self) -> DiffusionPolicy:
+        """A copy for CPU inference whose UNet runs int8 GEMMs (see :func:`quantize_int8`).
+
+        About 4x faster at batch 1 for the paper-size UNet, none at batch 50 (README). On the
+        trained cpu preset the predicted noise moves by 2-5% (diffusion steps 10-99), and
+        success over 100 episodes was unchanged. The vision encoder stays fp32.
+        """
+        if self.device.type != "cpu":
+            raise ValueError(f"int8 inference runs on the CPU; this policy is on {self.device}")
+        if not int8_available():
+            raise RuntimeError(
+                f"torch {torch.__version__} lacks the dynamic int8 kernels (fbgemm/x86 engine, "
+                f"engines here: {torch.backends.quantized.supported_engines})"
+            )
+        clone = copy.deepcopy(self).eval()
+        clone.requires_grad_(False)
+        clone.noise_pred_net = TracedNoiseNet(quantize_int8(clone.noise_pred_net))
+        clone.is_int8 = True
+        return clone
+
     # --- checkpoints --------------------------------------------------------------------------
 
     def stats_to_lists(self) -> dict[str, dict[str, list[float]]]:
@@ -308,6 +331,8 @@ class DiffusionPolicy(nn.Module):
         whatever training state ``extra`` holds (optimizer, lr_scheduler, ema, epoch, step, rng).
         Only tensors and plain Python values go in, so ``torch.load(weights_only=True)`` reads it.
         """
+        if self.is_int8:
+            raise ValueError("this is an int8 inference copy (to_int8()); save the fp32 policy")
         payload = {
             "format": CHECKPOINT_FORMAT,
             "config": self.config.to_dict(),
@@ -390,6 +415,137 @@ def ema_copy(policy: DiffusionPolicy) -> DiffusionPolicy:
     clone = copy.deepcopy(policy)
     clone.requires_grad_(False)
     return clone.eval()
+
+
+# -----------------------------------------------------------------------------------------------
+# int8 inference on the CPU.
+#
+# At batch 1 every UNet convolution is a GEMM with only 4-16 columns (the sequence positions),
+# so it is bound by streaming the weights: the paper UNet reads 320 MB of fp32 weights per
+# denoising step, and this machine's BLAS streams them at ~5 GB/s in that shape. Running each
+# conv as one dynamically quantized int8 GEMM (torch's fbgemm/x86 kernels: int8 weights with a
+# scale per output channel, activations quantized per call) reads 4x fewer bytes: 21 ms a call
+# instead of 61, and 13 ms once a TorchScript trace removes eager Python's per-op cost.
+
+
+def int8_available() -> bool:
+    """Whether this torch build has the dynamic int8 kernels ``to_int8()`` uses."""
+    try:
+        from torch.ao.nn.quantized.dynamic import Linear  # noqa: F401
+    except ImportError:
+        return False
+    return any(e in torch.backends.quantized.supported_engines for e in ("x86", "fbgemm"))
+
+
+def _int8_linear(weight: torch.Tensor, bias: torch.Tensor | None) -> nn.Module:
+    """A dynamically quantized ``y = x W^T + b`` with per-output-channel int8 weights."""
+    from torch.ao.nn.quantized.dynamic import Linear as DynamicQuantizedLinear
+    from torch.ao.quantization import per_channel_dynamic_qconfig
+
+    linear = nn.Linear(weight.shape[1], weight.shape[0], bias=bias is not None)
+    with torch.no_grad():
+        linear.weight.copy_(weight)
+        if bias is not None:
+            linear.bias.copy_(bias)
+    linear.qconfig = per_channel_dynamic_qconfig
+    with warnings.catch_warnings():
+        # torch announces the removal of quantized tensors (torchao is their successor); until
+        # then these are the fbgemm kernels that run int8 GEMMs on x86 CPUs. int8_available()
+        # tells whether a build still has them.
+        warnings.filterwarnings("ignore", message=".*quantized tensor creation functions")
+        return DynamicQuantizedLinear.from_float(linear)
+
+
+class Int8Conv1d(nn.Module):
+    """``nn.Conv1d`` (groups 1, dilation 1) as unfold + one int8 GEMM over ``C_in * K`` inputs."""
+
+    def __init__(self, conv: nn.Conv1d):
+        super().__init__()
+        self.kernel_size, self.stride = conv.kernel_size[0], conv.stride[0]
+        self.padding, self.out_channels = conv.padding[0], conv.out_channels
+        # (C_out, C_in, K) -> (C_out, C_in*K): columns in the order unfold lays them out
+        self.linear = _int8_linear(conv.weight.detach().flatten(1), conv.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, C_in, T) -> (B, C_out, T')``, ``T' = (T + 2 pad - K) // stride + 1``."""
+        batch = x.shape[0]
+        x = F.pad(x, (self.padding, self.padding))  # (B, C_in, T + 2 pad)
+        cols = x.unfold(2, self.kernel_size, self.stride)  # (B, C_in, T', K)
+        cols = cols.transpose(1, 2).reshape(-1, cols.shape[1] * self.kernel_size)  # (B*T', C_in*K)
+        y = self.linear(cols).view(batch, -1, self.out_channels)  # (B, T', C_out)
+        return y.transpose(1, 2)  # (B, C_out, T')
+
+
+class Int8ConvTranspose1d(nn.Module):
+    """``nn.ConvTranspose1d`` as one int8 GEMM per input position, then overlap-add (fold).
+
+    Also sidesteps torch's CPU kernel for 1-D transposed convs, which is slow at batch 1.
+    """
+
+    def __init__(self, conv: nn.ConvTranspose1d):
+        super().__init__()
+        self.kernel_size, self.stride = conv.kernel_size[0], conv.stride[0]
+        self.padding, self.out_channels = conv.padding[0], conv.out_channels
+        self.output_padding = conv.output_padding[0]
+        weight = conv.weight.detach()  # (C_in, C_out, K)
+        self.linear = _int8_linear(weight.flatten(1).T.contiguous(), None)  # (C_out*K, C_in)
+        self.register_buffer("bias", conv.bias.detach().clone() if conv.bias is not None else None)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, C_in, T) -> (B, C_out, (T - 1) stride - 2 pad + K + output_padding)``."""
+        batch, _, length = x.shape
+        out_len = (length - 1) * self.stride - 2 * self.padding + self.kernel_size
+        out_len += self.output_padding
+        taps = self.linear(x.transpose(1, 2).reshape(batch * length, -1))  # (B*T, C_out*K)
+        taps = taps.view(batch, length, -1).transpose(1, 2)  # (B, C_out*K, T)
+        y = F.fold(taps, output_size=(1, out_len), kernel_size=(1, self.kernel_size),
+                   stride=(1, self.stride), padding=(0, self.padding))  # (B, C_out, 1, T_out)
+        y = y.squeeze(2)  # (B, C_out, T_out)
+        return y if self.bias is None else y + self.bias[:, None]
+
+
+class TracedNoiseNet(nn.Module):
+    """``net(sample, timestep, global_cond)`` run through TorchScript, one trace per input shape.
+
+    A trace replays the graph without eager Python's per-op cost, about 8 of the int8 paper
+    UNet's 21 ms per call at batch 1. (torch.compile cannot trace the quantized ops and breaks
+    its graph at every one of them, which made it slower.)
+    """
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+        self._traces: dict[tuple, torch.jit.ScriptModule] = {}
+
+    def forward(self, sample: torch.Tensor, timestep, global_cond: torch.Tensor) -> torch.Tensor:
+        """Same contract as the wrapped net: ``(B, T, A), step, (B, G) -> (B, T, A)``."""
+        k = self.net._step_tensor(timestep, sample.shape[0], sample.device)  # (B,)
+        key = (tuple(sample.shape), tuple(global_cond.shape), k.dtype)
+        trace = self._traces.get(key)
+        if trace is None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", FutureWarning)  # TorchScript is deprecated
+                # The net's shape checks become constants: right, as each shape has its own trace.
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                traced = torch.jit.trace(self.net, (sample, k, global_cond), check_trace=False)
+                trace = self._traces[key] = torch.jit.freeze(traced.eval())
+        return trace(sample, k, global_cond)
+
+
+def quantize_int8(module: nn.Module) -> nn.Module:
+    """Swap, in place, every Conv1d, ConvTranspose1d and Linear under ``module`` for its int8
+    version (CPU only). Returns ``module``."""
+    for name, child in module.named_children():
+        if type(child) is nn.Conv1d and child.groups == 1 and child.dilation[0] == 1 \
+                and child.padding_mode == "zeros" and not isinstance(child.padding, str):
+            setattr(module, name, Int8Conv1d(child))
+        elif type(child) is nn.ConvTranspose1d and child.groups == 1 and child.dilation[0] == 1:
+            setattr(module, name, Int8ConvTranspose1d(child))
+        elif type(child) is nn.Linear:
+            setattr(module, name, _int8_linear(child.weight.detach(), child.bias))
+        else:
+            quantize_int8(child)
+    return module
 
 
 # -----------------------------------------------------------------------------------------------

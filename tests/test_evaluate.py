@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from dp_tutorial.evaluate import EvalConfig, evaluate, main, stack_history
-from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
+from dp_tutorial.policy import DiffusionPolicy, PolicyConfig, int8_available
 
 TINY = dict(down_dims=(16, 32, 64), diffusion_step_embed_dim=16, num_inference_steps=3)
 
@@ -73,3 +73,13 @@ def test_config_and_cli_errors(policy, tmp_path, capsys):
                  "--max-steps", "8", "--videos", "0", "--no-progress"]) == 0
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert len(metrics["episodes"]) == 1 and metrics["episodes"][0]["steps"] == 8
+    assert metrics["int8"] is False
+
+
+@pytest.mark.skipif(not int8_available(), reason="no fbgemm/x86 int8 kernels")
+def test_cli_int8_runs_the_quantized_copy(policy, tmp_path):
+    path = policy.save(tmp_path / "policy.pt")
+    assert main(["--ckpt", str(path), "--out", str(tmp_path / "eval"), "--episodes", "2",
+                 "--max-steps", "8", "--videos", "0", "--no-progress", "--int8"]) == 0
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert metrics["int8"] is True and [e["steps"] for e in metrics["episodes"]] == [8, 8]

@@ -11,7 +11,9 @@ from dp_tutorial.policy import (
     DiffusionPolicy,
     PolicyConfig,
     colab_state_dict_to_policy,
+    int8_available,
     load_colab_policy,
+    quantize_int8,
     read_checkpoint,
 )
 
@@ -181,3 +183,57 @@ def test_colab_state_dicts_load_into_a_policy(obs_type, section, tmp_path):
     if obs_type == "state":
         out = policy.predict_action(np.full((1, 2, 5), 256.0, np.float32), num_inference_steps=2)
         assert out["action"].shape == (1, 8, 2)
+
+
+needs_int8 = pytest.mark.skipif(not int8_available(), reason="no fbgemm/x86 int8 kernels")
+
+
+@needs_int8
+@pytest.mark.parametrize("conv", [
+    torch.nn.Conv1d(24, 40, kernel_size=5, padding=2),  # the blocks' convs
+    torch.nn.Conv1d(40, 40, kernel_size=3, stride=2, padding=1),  # Downsample1d
+    torch.nn.Conv1d(24, 2, kernel_size=1),  # the final projection
+    torch.nn.ConvTranspose1d(40, 40, kernel_size=4, stride=2, padding=1),  # Upsample1d
+], ids=["k5", "k3-stride2", "k1", "transposed"])
+def test_int8_convs_compute_the_float_convolution(conv):
+    torch.manual_seed(0)
+    x = torch.randn(3, conv.in_channels, 16)
+    int8 = quantize_int8(torch.nn.Sequential(conv))
+    assert type(int8[0]).__name__.startswith("Int8")
+    with torch.inference_mode():
+        ref, out = conv(x), int8(x)
+    assert out.shape == ref.shape
+    # A wrong column order would give errors of order 1; int8 rounding gives about 1%.
+    assert ((out - ref).norm() / ref.norm()).item() < 0.03
+
+
+@needs_int8
+def test_int8_policy_predicts_close_to_fp32_and_traces_per_shape(keypoint_policy):
+    int8 = keypoint_policy.to_int8()
+    assert int8.is_int8 and not keypoint_policy.is_int8
+    assert isinstance(keypoint_policy.noise_pred_net.final_conv[1], torch.nn.Conv1d)  # untouched
+    torch.manual_seed(0)
+    for batch in (1, 3):  # one trace each
+        sample, cond = torch.randn(batch, 16, 2), torch.rand(batch, 40) * 2 - 1
+        with torch.inference_mode():
+            ref = keypoint_policy.noise_pred_net(sample, 7, global_cond=cond)
+            eager = int8.noise_pred_net.net(sample, 7, global_cond=cond)
+            traced = int8.noise_pred_net(sample, 7, global_cond=cond)
+        torch.testing.assert_close(traced, eager)  # the trace replays the same ops
+        assert ((traced - ref).norm() / ref.norm()).item() < 0.1  # a layout bug gives ~1
+    assert len(int8.noise_pred_net._traces) == 2
+    obs = np.random.default_rng(0).uniform(0, 512, size=(3, 2, 20)).astype(np.float32)
+    a = keypoint_policy.predict_action(obs, generator=torch.Generator().manual_seed(1))
+    b = int8.predict_action(obs, generator=torch.Generator().manual_seed(1))
+    c = keypoint_policy.predict_action(obs, generator=torch.Generator().manual_seed(2))
+    int8_shift = (a["action_pred"] - b["action_pred"]).abs().mean().item()
+    other_noise_shift = (a["action_pred"] - c["action_pred"]).abs().mean().item()
+    print(f"int8 moves actions by {int8_shift:.1f} px, other noise by {other_noise_shift:.1f} px")
+    assert int8_shift < 0.2 * other_noise_shift
+
+
+@needs_int8
+def test_int8_copy_refuses_to_be_saved(keypoint_policy, tmp_path):
+    with pytest.raises(ValueError, match="int8 inference copy"):
+        keypoint_policy.to_int8().save(tmp_path / "int8.pt")
+    assert not (tmp_path / "int8.pt").exists()
