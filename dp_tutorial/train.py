@@ -110,20 +110,20 @@ def make_config(preset: str, obs_type: str, out: str, **overrides) -> TrainConfi
                         warmup_steps=5)
     elif preset == "cpu":  # the best policy this 2-core machine trains in 30 minutes (README)
         # Measured here (keypoints, 2 threads): a (64, 128, 256) UNet (4.2M parameters) trains
-        # at 270 samples/s at batch 64, 316 at 128, 339 at 256; wider ones are 2-4x slower.
-        # In a fixed time more optimizer steps beat bigger batches, so batch 64: with the fused
-        # AdamW an epoch of the 206 demonstrations is ~88 s, so 19 epochs (7,068 steps) fit in
-        # 30 minutes. So few steps want a larger learning rate than the paper's 1e-4 (tuned for
-        # thousands of epochs): 5e-4 reached a lower validation loss by epoch 10 than 1e-4 by
-        # epoch 17 and lifted success on the paper seeds from 10-16% to 40-44%; 1e-3 was worse
-        # again (README, Results). DDPM-100 sampling is the default; on this briefly trained
-        # network it matches DDIM-10 on success (36% and 34% over 200 episodes) and scores
-        # higher (0.954 against 0.927).
+        # at 270 samples/s at batch 64, 316 at 128, 339 at 256; wider ones are 2-4x slower. In
+        # a fixed time more optimizer steps beat bigger batches, so batch 64. So few steps want
+        # a larger learning rate than the paper's 1e-4 (tuned for thousands of epochs): 5e-4
+        # lifted success on the paper seeds from 10-16% to 40-44% (17 epochs of the 4.2M net);
+        # 1e-3 was worse again. The (48, 96, 192) UNet (2.5M) takes 59 s an epoch against 86 s,
+        # so 27 epochs (10,044 steps) fit where the 4.2M net fit 19. Over 200 episodes with
+        # DDPM-100 that raised success from 36% to 44% (score 0.954 -> 0.961; README, Results).
+        # DDPM-100 sampling is the default: on this briefly trained network it beats DDIM-10
+        # (44% against 36% success over 200 episodes, score 0.961 against 0.933).
         policy = PolicyConfig(
-            obs_type=obs_type, down_dims=(64, 128, 256), diffusion_step_embed_dim=64,
+            obs_type=obs_type, down_dims=(48, 96, 192), diffusion_step_embed_dim=64,
             sampler="ddpm", num_inference_steps=100,
         )
-        settings = dict(epochs=19, batch_size=64, lr=5e-4, save_every=2)
+        settings = dict(epochs=27, batch_size=64, lr=5e-4, save_every=3)
     else:  # the Colab's sizes
         policy = PolicyConfig(obs_type=obs_type, crop_shape=None)
         settings = dict(epochs=100, batch_size=64 if image else 256, save_every=10)
