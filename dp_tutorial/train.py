@@ -114,16 +114,17 @@ def make_config(preset: str, obs_type: str, out: str, **overrides) -> TrainConfi
         # a fixed time more optimizer steps beat bigger batches, so batch 64. So few steps want
         # a larger learning rate than the paper's 1e-4 (tuned for thousands of epochs): 5e-4
         # lifted success on the paper seeds from 10-16% to 40-44% (17 epochs of the 4.2M net);
-        # 1e-3 was worse again. The (48, 96, 192) UNet (2.5M) takes 59 s an epoch against 86 s,
-        # so 27 epochs (10,044 steps) fit where the 4.2M net fit 19. Over 200 episodes with
-        # DDPM-100 that raised success from 36% to 44% (score 0.954 -> 0.961; README, Results).
+        # 1e-3 was worse again. Narrower nets take fewer seconds an epoch (4.2M: 86 s, 2.5M
+        # (48, 96, 192): 59 s, 1.2M (32, 64, 128): 41 s), so more epochs fit in the budget: 19,
+        # 27 and 38. Over 200 episodes with DDPM-100 that gave 36%, 44% and 46% success (score
+        # 0.954, 0.961, 0.971; README, Results), so the narrowest, for 38 epochs (14,136 steps).
         # DDPM-100 sampling is the default: on this briefly trained network it beats DDIM-10
-        # (44% against 36% success over 200 episodes, score 0.961 against 0.933).
+        # (46% against 42% success over 200 episodes, score 0.971 against 0.937).
         policy = PolicyConfig(
-            obs_type=obs_type, down_dims=(48, 96, 192), diffusion_step_embed_dim=64,
+            obs_type=obs_type, down_dims=(32, 64, 128), diffusion_step_embed_dim=64,
             sampler="ddpm", num_inference_steps=100,
         )
-        settings = dict(epochs=27, batch_size=64, lr=5e-4, save_every=3)
+        settings = dict(epochs=38, batch_size=64, lr=5e-4, save_every=3)
     else:  # the Colab's sizes
         policy = PolicyConfig(obs_type=obs_type, crop_shape=None)
         settings = dict(epochs=100, batch_size=64 if image else 256, save_every=10)

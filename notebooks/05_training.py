@@ -103,7 +103,7 @@ print(f"untrained loss: {policy.compute_loss(batch).item():.3f}")
 # `dp_tutorial.train.train` adds what a real run needs around that loss: AdamW, a cosine LR
 # schedule with warm-up, the EMA, a validation loss on held-out episodes, a per-epoch log, the
 # loss curve and checkpoints. From a shell the same run is
-# `python -m dp_tutorial.train --preset cpu --obs keypoints --out runs/cpu` (about 27 minutes
+# `python -m dp_tutorial.train --preset cpu --obs keypoints --out runs/cpu` (about 26 minutes
 # on a 2-core CPU). Here: the tiny preset in CI, three epochs of the `cpu` preset otherwise.
 
 # %%
