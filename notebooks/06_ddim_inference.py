@@ -88,15 +88,15 @@ plt.show()
 # network calls replace 100. The observation is encoded once per chunk, not once per step.
 
 # %%
-timings = []
+timings = {}  # ms per action chunk at batch 1
 for sampler, steps in [("ddpm", 100), ("ddim", 16), ("ddim", 10), ("ddim", 5)]:
     policy.predict_action(history, sampler=sampler, num_inference_steps=steps)  # warm-up
     started = time.perf_counter()
     repeats = 1 if SMOKE else 5
     for _ in range(repeats):
         policy.predict_action(history, sampler=sampler, num_inference_steps=steps)
-    timings.append((f"{sampler.upper()}-{steps}", (time.perf_counter() - started) / repeats * 1e3))
-for name, ms in timings:
+    timings[f"{sampler.upper()}-{steps}"] = (time.perf_counter() - started) / repeats * 1e3
+for name, ms in timings.items():
     print(f"{name:9s} {ms:7.1f} ms per action chunk (batch 1)")
 
 # %% [markdown]
@@ -108,13 +108,13 @@ for name, ms in timings:
 
 # %%
 int8_policy = policy.to_int8()
-for name, candidate in (("fp32", policy), ("int8", int8_policy)):
-    candidate.predict_action(history, sampler="ddim", num_inference_steps=10)  # warm-up, trace
-    started = time.perf_counter()
-    for _ in range(repeats):
-        candidate.predict_action(history, sampler="ddim", num_inference_steps=10)
-    ms = (time.perf_counter() - started) / repeats * 1e3
-    print(f"DDIM-10 {name}: {ms:6.1f} ms per action chunk (batch 1)")
+int8_policy.predict_action(history, sampler="ddim", num_inference_steps=10)  # warm-up, trace
+started = time.perf_counter()
+for _ in range(repeats):
+    int8_policy.predict_action(history, sampler="ddim", num_inference_steps=10)
+int8_ms = (time.perf_counter() - started) / repeats * 1e3
+print(f"DDIM-10 per action chunk (batch 1): fp32 {timings['DDIM-10']:.1f} ms (above), "
+      f"int8 {int8_ms:.1f} ms")
 fp32_plan, int8_plan = (  # the same noise for both
     candidate.predict_action(history, sampler="ddim", num_inference_steps=10,
                              generator=torch.Generator().manual_seed(0))["action"]
