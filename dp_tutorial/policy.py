@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 
 from dp_tutorial.dataset import normalize_data, unnormalize_data
-from dp_tutorial.unet import ConditionalUnet1D
+from dp_tutorial.unet import ConditionalResidualBlock1D, ConditionalUnet1D
 from dp_tutorial.vision import ImageEncoder
 
 OBS_TYPES = ("state", "keypoints", "image")
@@ -258,6 +258,24 @@ class DiffusionPolicy(nn.Module):
         scheduler.set_timesteps(steps)
         return scheduler
 
+    def _cached_sampler(self, num_inference_steps: int | None, sampler: str | None):
+        # Building a scheduler costs 2 ms, as much as a tenth of a fast chunk; DDPM's and
+        # DDIM's step() keep no state between calls, so one per setting serves every chunk.
+        key = (sampler or self.config.sampler, num_inference_steps)
+        cache = self.__dict__.setdefault("_samplers", {})
+        if key not in cache:
+            cache[key] = self.make_sampler(num_inference_steps, sampler)
+        return cache[key]
+
+    def noise_predictor(self, global_cond: torch.Tensor):
+        """``(sample (B, T, 2), t) -> predicted noise (B, T, 2)`` for one chunk's condition
+        ``(B, G)``. The int8 copy computes here, once per chunk, the observation's share of
+        every FiLM layer (see :class:`Int8NoiseNet`)."""
+        net = self.noise_pred_net
+        if isinstance(net, Int8NoiseNet):
+            return net.bind(global_cond)
+        return lambda sample, t: net(sample, t, global_cond=global_cond)
+
     @torch.inference_mode()
     def predict_action(
         self,
@@ -279,14 +297,15 @@ class DiffusionPolicy(nn.Module):
         cfg = self.config
         nobs = self.normalize_obs(obs)
         global_cond = self.encode_obs(nobs)  # once per chunk, reused by every denoising step
-        scheduler = self.make_sampler(num_inference_steps, sampler)
+        scheduler = self._cached_sampler(num_inference_steps, sampler)
+        predict_noise = self.noise_predictor(global_cond)
         batch = global_cond.shape[0]
         sample = torch.randn(
             (batch, cfg.pred_horizon, cfg.action_dim), device=self.device, generator=generator
         )
         trajectory = [sample] if return_trajectory else None
         for t in scheduler.timesteps:
-            noise_pred = self.noise_pred_net(sample, t, global_cond=global_cond)
+            noise_pred = predict_noise(sample, t)  # the UNet, conditioned on this observation
             sample = scheduler.step(noise_pred, t, sample, generator=generator).prev_sample
             if return_trajectory:
                 trajectory.append(sample)
@@ -302,11 +321,12 @@ class DiffusionPolicy(nn.Module):
         return out
 
     def to_int8(self) -> DiffusionPolicy:
-        """A copy for CPU inference whose UNet runs int8 GEMMs (see :func:`quantize_int8`).
+        """A copy for CPU inference whose UNet runs int8 GEMMs (see :class:`Int8NoiseNet`).
 
-        About 4x faster at batch 1 for the paper-size UNet, none at batch 50 (README). On the
+        About 4x faster at batch 1 for the paper-size policy, none at batch 50 (README). On the
         trained cpu preset the predicted noise moves by 2-5% (diffusion steps 10-99), and
-        success over 100 episodes was unchanged. The vision encoder stays fp32.
+        success over 100 episodes was unchanged. An image policy's encoder runs channels-last,
+        its last stage's convolutions as int8 GEMMs, from a trace per input shape.
         """
         if self.device.type != "cpu":
             raise ValueError(f"int8 inference runs on the CPU; this policy is on {self.device}")
@@ -315,9 +335,11 @@ class DiffusionPolicy(nn.Module):
                 f"torch {torch.__version__} lacks the dynamic int8 kernels (fbgemm/x86 engine, "
                 f"engines here: {torch.backends.quantized.supported_engines})"
             )
-        clone = copy.deepcopy(self).eval()
-        clone.requires_grad_(False)
-        clone.noise_pred_net = TracedNoiseNet(quantize_int8(clone.noise_pred_net))
+        clone = frozen_copy(self)
+        clone.noise_pred_net = Int8NoiseNet(clone.noise_pred_net, self.config.num_train_timesteps)
+        if clone.obs_encoder is not None:
+            encoder = clone.obs_encoder.to(memory_format=torch.channels_last)
+            clone.obs_encoder = TracedPerShape(quantize_int8(encoder, min_conv2d_weights=2**20))
         clone.is_int8 = True
         return clone
 
@@ -410,8 +432,8 @@ def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
     return path
 
 
-def ema_copy(policy: DiffusionPolicy) -> DiffusionPolicy:
-    """A frozen copy whose weights the EMA writes into (for evaluation and checkpoints)."""
+def frozen_copy(policy: DiffusionPolicy) -> DiffusionPolicy:
+    """A copy in eval mode without gradients: the EMA's weights (training) or the int8 copy."""
     clone = copy.deepcopy(policy)
     clone.requires_grad_(False)
     return clone.eval()
@@ -457,22 +479,28 @@ def _int8_linear(weight: torch.Tensor, bias: torch.Tensor | None) -> nn.Module:
 
 
 class Int8Conv1d(nn.Module):
-    """``nn.Conv1d`` (groups 1, dilation 1) as unfold + one int8 GEMM over ``C_in * K`` inputs."""
+    """``nn.Conv1d`` (groups 1, dilation 1) as one int8 GEMM over windows of ``K`` time steps.
+
+    Works time-major: the input is read as ``(B, T, C_in)``, and the output ``(B, C_out, T')``
+    is a transposed view of ``(B, T', C_out)``. Two copies a conv remain: the padded input and
+    its overlapping windows.
+    """
 
     def __init__(self, conv: nn.Conv1d):
         super().__init__()
         self.kernel_size, self.stride = conv.kernel_size[0], conv.stride[0]
         self.padding, self.out_channels = conv.padding[0], conv.out_channels
-        # (C_out, C_in, K) -> (C_out, C_in*K): columns in the order unfold lays them out
-        self.linear = _int8_linear(conv.weight.detach().flatten(1), conv.bias)
+        # (C_out, C_in, K) -> (C_out, K*C_in): a window of K time steps, each of C_in channels
+        self.linear = _int8_linear(conv.weight.detach().permute(0, 2, 1).flatten(1), conv.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, C_in, T) -> (B, C_out, T')``, ``T' = (T + 2 pad - K) // stride + 1``."""
-        batch = x.shape[0]
-        x = F.pad(x, (self.padding, self.padding))  # (B, C_in, T + 2 pad)
-        cols = x.unfold(2, self.kernel_size, self.stride)  # (B, C_in, T', K)
-        cols = cols.transpose(1, 2).reshape(-1, cols.shape[1] * self.kernel_size)  # (B*T', C_in*K)
-        y = self.linear(cols).view(batch, -1, self.out_channels)  # (B, T', C_out)
+        # No arithmetic on shapes here: a trace would replay it as tensor ops on every call.
+        x = x.transpose(1, 2)  # (B, T, C_in): a view, contiguous when time-major already
+        if self.padding:
+            x = F.pad(x, (0, 0, self.padding, self.padding))  # (B, T + 2 pad, C_in)
+        windows = x.unfold(1, self.kernel_size, self.stride).transpose(2, 3)  # (B, T', K, C_in)
+        y = self.linear(windows.flatten(2))  # (B, T', K*C_in) -> (B, T', C_out)
         return y.transpose(1, 2)  # (B, C_out, T')
 
 
@@ -493,59 +521,197 @@ class Int8ConvTranspose1d(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, C_in, T) -> (B, C_out, (T - 1) stride - 2 pad + K + output_padding)``."""
-        batch, _, length = x.shape
-        out_len = (length - 1) * self.stride - 2 * self.padding + self.kernel_size
+        out_len = (x.shape[2] - 1) * self.stride - 2 * self.padding + self.kernel_size
         out_len += self.output_padding
-        taps = self.linear(x.transpose(1, 2).reshape(batch * length, -1))  # (B*T, C_out*K)
-        taps = taps.view(batch, length, -1).transpose(1, 2)  # (B, C_out*K, T)
+        taps = self.linear(x.transpose(1, 2))  # (B, T, C_in) -> (B, T, C_out*K)
+        taps = taps.transpose(1, 2)  # (B, C_out*K, T)
         y = F.fold(taps, output_size=(1, out_len), kernel_size=(1, self.kernel_size),
                    stride=(1, self.stride), padding=(0, self.padding))  # (B, C_out, 1, T_out)
         y = y.squeeze(2)  # (B, C_out, T_out)
         return y if self.bias is None else y + self.bias[:, None]
 
 
-class TracedNoiseNet(nn.Module):
-    """``net(sample, timestep, global_cond)`` run through TorchScript, one trace per input shape.
+class Int8Conv2d(nn.Module):
+    """``nn.Conv2d`` (groups 1, dilation 1, zero padding) as im2col + one int8 GEMM, channels-last.
+
+    Worth it only where the feature map is small and the weights large: in a ResNet-18 on
+    96x96 frames the last stage works on 3x3 maps, so each conv is a GEMM of 9 rows per image,
+    bound by reading its 1-2M weights (11.4 -> 6.4 ms for the stage on two frames).
+    """
+
+    def __init__(self, conv: nn.Conv2d):
+        super().__init__()
+        self.kernel_size, self.stride = conv.kernel_size, conv.stride
+        self.padding, self.out_channels = conv.padding, conv.out_channels
+        # (C_out, C_in, kh, kw) -> (C_out, kh*kw*C_in): the column order of channels-last patches
+        weight = conv.weight.detach().permute(0, 2, 3, 1).flatten(1)
+        self.linear = _int8_linear(weight, conv.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, C_in, H, W) -> (B, C_out, H', W')``, the output laid out channels-last."""
+        (kh, kw), (sh, sw), (ph, pw) = self.kernel_size, self.stride, self.padding
+        x = x.permute(0, 2, 3, 1)  # (B, H, W, C_in): a view, as the encoder runs channels-last
+        if ph or pw:
+            x = F.pad(x, (0, 0, pw, pw, ph, ph))  # (B, H + 2 ph, W + 2 pw, C_in)
+        patches = x.unfold(1, kh, sh).unfold(2, kw, sw)  # (B, H', W', C_in, kh, kw)
+        patches = patches.permute(0, 1, 2, 4, 5, 3).flatten(3)  # (B, H', W', kh*kw*C_in)
+        y = self.linear(patches)  # (B, H', W', C_out)
+        return y.permute(0, 3, 1, 2)  # (B, C_out, H', W'), a view: no copy
+
+
+def _plain(conv: nn.Module, ndim: int) -> bool:
+    """Groups 1, dilation 1, numeric zero padding: what the int8 convs implement."""
+    return (conv.groups == 1 and conv.dilation == (1,) * ndim and conv.padding_mode == "zeros"
+            and not isinstance(conv.padding, str))
+
+
+def quantize_int8(module: nn.Module, min_conv2d_weights: int | None = None) -> nn.Module:
+    """Swap, in place, every Conv1d, ConvTranspose1d and Linear under ``module`` for its int8
+    version (CPU only), and each Conv2d with at least ``min_conv2d_weights`` weights (None:
+    no Conv2d); and every Mish for one that this CPU computes faster. Returns ``module``."""
+    for name, child in module.named_children():
+        if type(child) is nn.Conv1d and _plain(child, 1):
+            setattr(module, name, Int8Conv1d(child))
+        elif type(child) is nn.ConvTranspose1d and _plain(child, 1):
+            setattr(module, name, Int8ConvTranspose1d(child))
+        elif type(child) is nn.Conv2d and _plain(child, 2) and min_conv2d_weights is not None \
+                and child.weight.numel() >= min_conv2d_weights:
+            setattr(module, name, Int8Conv2d(child))
+        elif type(child) is nn.Linear:
+            setattr(module, name, _int8_linear(child.weight.detach(), child.bias))
+        elif type(child) is nn.Mish:
+            setattr(module, name, _ExpMish())
+        else:
+            quantize_int8(child, min_conv2d_weights)
+    return module
+
+
+class TracedPerShape(nn.Module):
+    """``module(*tensors)`` run through TorchScript, one frozen trace per input shape and dtype.
 
     A trace replays the graph without eager Python's per-op cost, about 8 of the int8 paper
     UNet's 21 ms per call at batch 1. (torch.compile cannot trace the quantized ops and breaks
-    its graph at every one of them, which made it slower.)
+    its graph at every one of them, which made it slower.) The module's Python-side checks
+    run once per shape, while it is traced.
     """
 
-    def __init__(self, net: nn.Module):
+    def __init__(self, module: nn.Module):
         super().__init__()
-        self.net = net
+        self.module = module
         self._traces: dict[tuple, torch.jit.ScriptModule] = {}
 
-    def forward(self, sample: torch.Tensor, timestep, global_cond: torch.Tensor) -> torch.Tensor:
-        """Same contract as the wrapped net: ``(B, T, A), step, (B, G) -> (B, T, A)``."""
-        k = self.net._step_tensor(timestep, sample.shape[0], sample.device)  # (B,)
-        key = (tuple(sample.shape), tuple(global_cond.shape), k.dtype)
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """Same contract as the wrapped module."""
+        key = tuple((tuple(x.shape), x.dtype) for x in inputs)
         trace = self._traces.get(key)
         if trace is None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", FutureWarning)  # TorchScript is deprecated
-                # The net's shape checks become constants: right, as each shape has its own trace.
+                # Shape checks become constants: right, as each shape has its own trace.
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
-                traced = torch.jit.trace(self.net, (sample, k, global_cond), check_trace=False)
+                traced = torch.jit.trace(self.module, inputs, check_trace=False)
                 trace = self._traces[key] = torch.jit.freeze(traced.eval())
-        return trace(sample, k, global_cond)
+        return trace(*inputs)
 
 
-def quantize_int8(module: nn.Module) -> nn.Module:
-    """Swap, in place, every Conv1d, ConvTranspose1d and Linear under ``module`` for its int8
-    version (CPU only). Returns ``module``."""
-    for name, child in module.named_children():
-        if type(child) is nn.Conv1d and child.groups == 1 and child.dilation[0] == 1 \
-                and child.padding_mode == "zeros" and not isinstance(child.padding, str):
-            setattr(module, name, Int8Conv1d(child))
-        elif type(child) is nn.ConvTranspose1d and child.groups == 1 and child.dilation[0] == 1:
-            setattr(module, name, Int8ConvTranspose1d(child))
-        elif type(child) is nn.Linear:
-            setattr(module, name, _int8_linear(child.weight.detach(), child.bias))
-        else:
-            quantize_int8(child)
-    return module
+class _ExpMish(nn.Module):
+    """Mish from one ``exp``: ``x n / (n + 2)`` with ``n = e^x (e^x + 2)`` equals
+    ``x tanh(softplus(x))``. torch's CPU ``mish`` kernel is scalar in some builds: 51 against
+    36 us a call on the paper UNet's ``(1, 256, 16)`` activations, in a trace."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Any shape -> the same shape."""
+        e = torch.exp(x.clamp(max=20.0))  # above 20, n / (n + 2) is 1 in float32 anyway
+        n = e * (e + 2)
+        return x * n / (n + 2)
+
+
+class _FiLMSlice(nn.Module):
+    """Stands in for a residual block's ``cond_encoder``: its precomputed FiLM vector is a slice
+    of the condition that the UNet hands every block."""
+
+    def __init__(self, start: int, width: int):
+        super().__init__()
+        self.start, self.width = start, width
+
+    def forward(self, films: torch.Tensor) -> torch.Tensor:
+        """``(B, F) -> (B, 2 C)``: this block's scales and shifts."""
+        return films[:, self.start : self.start + self.width]
+
+
+class _NoStepEmbedding(nn.Module):
+    """Stands in for the step encoder once the step's share of FiLM is precomputed."""
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        """``(B,) -> (B, 0)``: concatenated with the FiLM vectors, it adds nothing."""
+        return torch.zeros(k.shape[0], 0, device=k.device)
+
+
+class Int8NoiseNet(nn.Module):
+    """A ``ConditionalUnet1D`` for CPU inference: int8 convolutions, FiLM precomputed, traced.
+
+    Each residual block's FiLM layer computes ``W [mish(step embedding); mish(global_cond)] +
+    b``; Mish acts elementwise, so the product splits over the concatenation. The step's
+    share is computed here, in fp32, for every training step (a ``(num_train_timesteps, F)``
+    table), and the observation's share by :meth:`bind`, once per chunk. The UNet then only
+    reads slices of ``table[k] + observation share``: its 12 FiLM GEMVs a call (23% of the paper
+    UNet's weights) and the step MLP are gone. The rest runs as :func:`quantize_int8` makes
+    it, replayed by :class:`TracedPerShape`.
+    """
+
+    def __init__(self, unet: ConditionalUnet1D, num_train_timesteps: int):
+        super().__init__()
+        self.global_cond_dim, self.num_train_timesteps = unet.global_cond_dim, num_train_timesteps
+        blocks = [m for m in unet.modules() if isinstance(m, ConditionalResidualBlock1D)]
+        step_dim = unet.diffusion_step_encoder[-1].out_features
+        with torch.no_grad():
+            steps = F.mish(unet.diffusion_step_encoder(torch.arange(num_train_timesteps)))
+            step_films, obs_weights, start = [], [], 0
+            for block in blocks:
+                linear = block.cond_encoder[1]  # (2 C, step_dim + G)
+                step_films.append(steps @ linear.weight[:, :step_dim].T + linear.bias)  # (S, 2C)
+                obs_weights.append(linear.weight[:, step_dim:])  # (2 C, G)
+                block.cond_encoder = _FiLMSlice(start, linear.out_features)
+                start += linear.out_features
+        self.register_buffer("step_films", torch.cat(step_films, dim=1))  # (S, F)
+        self.obs_films = _int8_linear(torch.cat(obs_weights), None)  # (B, G) -> (B, F)
+        unet.diffusion_step_encoder = _NoStepEmbedding()
+        unet.global_cond_dim = start  # the condition the UNet gets is now the FiLM vectors
+        self._step_tensor = unet._step_tensor
+        self.unet = TracedPerShape(quantize_int8(unet))
+
+    def bind(self, global_cond: torch.Tensor):
+        """``(sample (B, T, A), timestep) -> noise (B, T, A)`` for the condition ``(B, G)``."""
+        if global_cond.ndim != 2 or global_cond.shape[1] != self.global_cond_dim:
+            raise ValueError(f"global_cond must be (B, global_cond_dim)=(B, "
+                             f"{self.global_cond_dim}), got {tuple(global_cond.shape)}")
+        obs_films = self.obs_films(F.mish(global_cond))  # (B, G) -> (B, F), once per chunk
+
+        def predict_noise(sample: torch.Tensor, timestep) -> torch.Tensor:
+            if sample.ndim != 3 or sample.shape[0] != global_cond.shape[0]:
+                raise ValueError(f"sample must be (B, T, A) with B={global_cond.shape[0]} as in "
+                                 f"global_cond, got {tuple(sample.shape)}")
+            k = self._steps(timestep, sample.shape[0], sample.device)  # (B,)
+            films = self.step_films.index_select(0, k) + obs_films  # (B, F)
+            return self.unet(sample, k, films)
+
+        return predict_noise
+
+    def _steps(self, timestep, batch: int, device: torch.device) -> torch.Tensor:
+        k = self._step_tensor(timestep, batch, device)  # (B,); checks the type and shape
+        if k.is_floating_point():
+            if not torch.equal(k, k.round()):
+                raise ValueError(f"int8 UNet: timesteps must be whole numbers, got {k.tolist()}")
+            k = k.long()
+        low, high = int(k.min()), int(k.max())
+        if low < 0 or high >= self.num_train_timesteps:
+            raise ValueError(f"int8 UNet: timesteps must be in [0, {self.num_train_timesteps}), "
+                             f"got {low}..{high}")
+        return k
+
+    def forward(self, sample: torch.Tensor, timestep, global_cond: torch.Tensor) -> torch.Tensor:
+        """``ConditionalUnet1D``'s contract: ``(B, T, A), step, (B, G) -> (B, T, A)``."""
+        return self.bind(global_cond)(sample, timestep)
 
 
 # -----------------------------------------------------------------------------------------------

@@ -38,7 +38,7 @@ from dp_tutorial.policy import (
     DiffusionPolicy,
     PolicyConfig,
     check_compatible,
-    ema_copy,
+    frozen_copy,
     read_checkpoint,
 )
 
@@ -294,7 +294,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False,
     policy = DiffusionPolicy(cfg.policy, train_set.stats).to(device)
     if device.type == "cuda" and cfg.obs_type == "image":
         policy = policy.to(memory_format=torch.channels_last)
-    ema_policy = ema_copy(policy)
+    ema_policy = frozen_copy(policy)  # the EMA writes its weights here
     # fused: one kernel over all parameters instead of a loop over 148 tensors (21.7 -> 6.0 ms a
     # step for the cpu preset's UNet on this CPU); CPU and CUDA have it.
     fused = True if device.type in ("cpu", "cuda") else None

@@ -208,20 +208,51 @@ def test_int8_convs_compute_the_float_convolution(conv):
 
 
 @needs_int8
+@pytest.mark.parametrize("conv", [
+    torch.nn.Conv2d(24, 40, kernel_size=3, padding=1),  # a ResNet block's convs
+    torch.nn.Conv2d(24, 40, kernel_size=3, stride=2, padding=1),  # a stage's first conv
+    torch.nn.Conv2d(24, 40, kernel_size=1, stride=2),  # its downsampling shortcut
+], ids=["3x3", "3x3-stride2", "1x1-stride2"])
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
+def test_int8_conv2d_computes_the_float_convolution(conv, layout):
+    torch.manual_seed(0)
+    x = torch.randn(2, 24, 7, 7).contiguous(memory_format=layout)
+    int8 = quantize_int8(torch.nn.Sequential(conv), min_conv2d_weights=0)
+    assert type(int8[0]).__name__ == "Int8Conv2d"
+    assert type(quantize_int8(torch.nn.Sequential(conv))[0]) is torch.nn.Conv2d  # opt-in only
+    with torch.inference_mode():
+        ref, out = conv(x), int8(x)
+    assert out.shape == ref.shape
+    assert ((out - ref).norm() / ref.norm()).item() < 0.03
+
+
+def test_the_int8_copys_mish_is_mish():
+    from dp_tutorial.policy import _ExpMish
+
+    x = torch.linspace(-60, 60, 20001)
+    torch.testing.assert_close(_ExpMish()(x), torch.nn.functional.mish(x), atol=2e-6, rtol=1e-5)
+
+
+@needs_int8
 def test_int8_policy_predicts_close_to_fp32_and_traces_per_shape(keypoint_policy):
     int8 = keypoint_policy.to_int8()
     assert int8.is_int8 and not keypoint_policy.is_int8
     assert isinstance(keypoint_policy.noise_pred_net.final_conv[1], torch.nn.Conv1d)  # untouched
+    net = int8.noise_pred_net
     torch.manual_seed(0)
     for batch in (1, 3):  # one trace each
         sample, cond = torch.randn(batch, 16, 2), torch.rand(batch, 40) * 2 - 1
         with torch.inference_mode():
             ref = keypoint_policy.noise_pred_net(sample, 7, global_cond=cond)
-            eager = int8.noise_pred_net.net(sample, 7, global_cond=cond)
-            traced = int8.noise_pred_net(sample, 7, global_cond=cond)
-        torch.testing.assert_close(traced, eager)  # the trace replays the same ops
-        assert ((traced - ref).norm() / ref.norm()).item() < 0.1  # a layout bug gives ~1
-    assert len(int8.noise_pred_net._traces) == 2
+            out = net(sample, 7, global_cond=cond)
+            bound = net.bind(cond)(sample, torch.tensor(7))
+            k = torch.full((batch,), 7)
+            films = net.step_films[k] + net.obs_films(torch.nn.functional.mish(cond))
+            eager = net.unet.module(sample, k, films)
+        torch.testing.assert_close(bound, out)
+        torch.testing.assert_close(out, eager)  # the trace replays the same ops
+        assert ((out - ref).norm() / ref.norm()).item() < 0.1  # a layout bug gives ~1
+    assert len(net.unet._traces) == 2
     obs = np.random.default_rng(0).uniform(0, 512, size=(3, 2, 20)).astype(np.float32)
     a = keypoint_policy.predict_action(obs, generator=torch.Generator().manual_seed(1))
     b = int8.predict_action(obs, generator=torch.Generator().manual_seed(1))
@@ -230,6 +261,47 @@ def test_int8_policy_predicts_close_to_fp32_and_traces_per_shape(keypoint_policy
     other_noise_shift = (a["action_pred"] - c["action_pred"]).abs().mean().item()
     print(f"int8 moves actions by {int8_shift:.1f} px, other noise by {other_noise_shift:.1f} px")
     assert int8_shift < 0.2 * other_noise_shift
+
+
+@needs_int8
+def test_int8_unet_names_bad_steps_and_shapes(keypoint_policy):
+    net = keypoint_policy.to_int8().noise_pred_net
+    sample, cond = torch.randn(2, 16, 2), torch.zeros(2, 40)
+    with pytest.raises(ValueError, match=r"in \[0, 100\), got 100..100"):
+        net(sample, 100, cond)
+    with pytest.raises(ValueError, match="whole numbers"):
+        net(sample, torch.tensor([3.5, 4.0]), cond)
+    with pytest.raises(ValueError, match=r"\(B, 40\), got \(2, 39\)"):
+        net(sample, 3, torch.zeros(2, 39))
+    with pytest.raises(ValueError, match="B=2 as in global_cond"):
+        net(torch.randn(3, 16, 2), 3, cond)
+    torch.testing.assert_close(net(sample, 3.0, cond), net(sample, 3, cond))
+
+
+@needs_int8
+def test_int8_image_policy_encodes_close_to_fp32():
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(PolicyConfig(obs_type="image", **TINY), image_stats()).eval()
+    int8 = policy.to_int8()
+    resnet = int8.obs_encoder.module.backbone
+    assert type(resnet.layer4[1].conv2).__name__ == "Int8Conv2d"  # 3x3 maps at 96x96
+    assert type(resnet.layer3[1].conv2) is torch.nn.Conv2d and type(resnet.conv1) is torch.nn.Conv2d
+    obs = {"image": torch.rand(2, 2, 3, 96, 96), "agent_pos": torch.rand(2, 2, 2) * 512}
+    with torch.inference_mode():
+        ref = policy.encode_obs(policy.normalize_obs(obs))
+        out = int8.encode_obs(int8.normalize_obs(obs))
+    assert out.shape == ref.shape == (2, 2 * (512 + 2))
+    assert ((out - ref).norm() / ref.norm()).item() < 0.05
+    assert int8.predict_action(obs)["action"].shape == (2, 8, 2)
+
+
+def test_samplers_are_built_once_per_setting(keypoint_policy):
+    obs = np.full((1, 2, 20), 256.0, np.float32)
+    for steps in (3, 5, 3):
+        out = keypoint_policy.predict_action(obs, num_inference_steps=steps, return_trajectory=True)
+        assert out["trajectory"].shape[0] == steps + 1
+    cached = keypoint_policy._cached_sampler
+    assert cached(3, None) is cached(3, None) and cached(3, "ddpm") is not cached(3, None)
 
 
 @needs_int8
