@@ -103,8 +103,10 @@ for name, ms in timings.items():
 # On a CPU at batch 1 each convolution multiplies a large weight matrix by only 4-16 columns
 # (the positions of the sequence), so the time goes into reading weights. `to_int8()` makes an
 # inference copy whose UNet keeps its weights as int8 (4x fewer bytes) and replays a TorchScript
-# trace (no Python per layer). For the paper-size image policy, DDIM-10 drops from about 660 to
-# about 170 ms on a 2-core CPU (README, Benchmarks). The int8 actions differ by a few pixels.
+# trace (no Python per layer). Its FiLM layers are precomputed: the diffusion step's share once
+# for every step, the observation's share once per chunk. For the paper-size image policy,
+# DDIM-10 drops from about 690 to about 140 ms on a 2-core CPU (README, Benchmarks). The int8
+# actions differ by a few pixels.
 
 # %%
 int8_policy = policy.to_int8()
