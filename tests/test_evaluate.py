@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+import dp_tutorial.evaluate
 from dp_tutorial.evaluate import EvalConfig, evaluate, main, stack_history
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig, int8_available
 
@@ -83,3 +84,11 @@ def test_cli_int8_runs_the_quantized_copy(policy, tmp_path):
                  "--max-steps", "8", "--videos", "0", "--no-progress", "--int8"]) == 0
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert metrics["int8"] is True and [e["steps"] for e in metrics["episodes"]] == [8, 8]
+
+
+def test_cli_int8_without_the_kernels_is_a_one_line_error(policy, tmp_path, monkeypatch, capsys):
+    path = policy.save(tmp_path / "policy.pt")
+    monkeypatch.setattr(dp_tutorial.evaluate, "int8_available", lambda: False)
+    assert main(["--ckpt", str(path), "--out", str(tmp_path / "e"), "--int8"]) == 1
+    assert "lacks the fbgemm/x86 int8 kernels" in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()  # nothing written
