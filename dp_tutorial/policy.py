@@ -568,7 +568,7 @@ def _plain(conv: nn.Module, ndim: int) -> bool:
 def quantize_int8(module: nn.Module, min_conv2d_weights: int | None = None) -> nn.Module:
     """Swap, in place, every Conv1d, ConvTranspose1d and Linear under ``module`` for its int8
     version (CPU only), and each Conv2d with at least ``min_conv2d_weights`` weights (None:
-    no Conv2d); and every Mish for one that this CPU computes faster. Returns ``module``."""
+    no Conv2d). Returns ``module``."""
     for name, child in module.named_children():
         if type(child) is nn.Conv1d and _plain(child, 1):
             setattr(module, name, Int8Conv1d(child))
@@ -579,8 +579,6 @@ def quantize_int8(module: nn.Module, min_conv2d_weights: int | None = None) -> n
             setattr(module, name, Int8Conv2d(child))
         elif type(child) is nn.Linear:
             setattr(module, name, _int8_linear(child.weight.detach(), child.bias))
-        elif type(child) is nn.Mish:
-            setattr(module, name, _ExpMish())
         else:
             quantize_int8(child, min_conv2d_weights)
     return module
@@ -612,18 +610,6 @@ class TracedPerShape(nn.Module):
                 traced = torch.jit.trace(self.module, inputs, check_trace=False)
                 trace = self._traces[key] = torch.jit.freeze(traced.eval())
         return trace(*inputs)
-
-
-class _ExpMish(nn.Module):
-    """Mish from one ``exp``: ``x n / (n + 2)`` with ``n = e^x (e^x + 2)`` equals
-    ``x tanh(softplus(x))``. torch's CPU ``mish`` kernel is scalar in some builds: 51 against
-    36 us a call on the paper UNet's ``(1, 256, 16)`` activations, in a trace."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Any shape -> the same shape."""
-        e = torch.exp(x.clamp(max=20.0))  # above 20, n / (n + 2) is 1 in float32 anyway
-        n = e * (e + 2)
-        return x * n / (n + 2)
 
 
 class _FiLMSlice(nn.Module):

@@ -117,14 +117,15 @@ def make_config(preset: str, obs_type: str, out: str, **overrides) -> TrainConfi
         # 1e-3 was worse again. Narrower nets take fewer seconds an epoch (4.2M: 86 s, 2.5M
         # (48, 96, 192): 59 s, 1.2M (32, 64, 128): 41 s), so more epochs fit in the budget: 19,
         # 27 and 38. Over 200 episodes with DDPM-100 that gave 36%, 44% and 46% success (score
-        # 0.954, 0.961, 0.971; README, Results), so the narrowest, for 38 epochs (14,136 steps).
+        # 0.954, 0.961, 0.971; README, Results), so the narrowest. unet.Mish (one exp, its own
+        # backward) then cut an epoch from 40 to 37 s: 42 epochs (15,624 steps) in the budget.
         # DDPM-100 sampling is the default: on this briefly trained network it beats DDIM-10
         # (46% against 42% success over 200 episodes, score 0.971 against 0.937).
         policy = PolicyConfig(
             obs_type=obs_type, down_dims=(32, 64, 128), diffusion_step_embed_dim=64,
             sampler="ddpm", num_inference_steps=100,
         )
-        settings = dict(epochs=38, batch_size=64, lr=5e-4, save_every=3)
+        settings = dict(epochs=42, batch_size=64, lr=5e-4, save_every=3)
     else:  # the Colab's sizes
         policy = PolicyConfig(obs_type=obs_type, crop_shape=None)
         settings = dict(epochs=100, batch_size=64 if image else 256, save_every=10)

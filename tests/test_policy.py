@@ -226,13 +226,6 @@ def test_int8_conv2d_computes_the_float_convolution(conv, layout):
     assert ((out - ref).norm() / ref.norm()).item() < 0.03
 
 
-def test_the_int8_copys_mish_is_mish():
-    from dp_tutorial.policy import _ExpMish
-
-    x = torch.linspace(-60, 60, 20001)
-    torch.testing.assert_close(_ExpMish()(x), torch.nn.functional.mish(x), atol=2e-6, rtol=1e-5)
-
-
 @needs_int8
 def test_int8_policy_predicts_close_to_fp32_and_traces_per_shape(keypoint_policy):
     int8 = keypoint_policy.to_int8()

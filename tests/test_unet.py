@@ -14,6 +14,7 @@ from dp_tutorial.unet import (
     ConditionalUnet1D,
     Conv1dBlock,
     Downsample1d,
+    Mish,
     SinusoidalPosEmb,
     Upsample1d,
 )
@@ -196,3 +197,17 @@ def test_gradients_reach_every_parameter():
     loss.backward()
     missing = [name for name, p in net.named_parameters() if p.grad is None]
     assert missing == []
+
+
+def test_mish_and_its_gradient_match_torchs():
+    x = torch.cat([torch.linspace(-60, 60, 4001), torch.tensor([0.0, -1e-8, 19.99, 20.0, 20.01])])
+    mish = Mish()
+    with torch.no_grad():  # the plain-ops path (inference, traces)
+        torch.testing.assert_close(mish(x), torch.nn.functional.mish(x), atol=2e-6, rtol=1e-5)
+    ours, ref = x.clone().requires_grad_(), x.clone().requires_grad_()
+    grad = torch.randn_like(x)
+    mish(ours).backward(grad)  # the hand-written backward
+    torch.nn.functional.mish(ref).backward(grad)
+    torch.testing.assert_close(ours.grad, ref.grad, atol=2e-6, rtol=1e-5)
+    double = torch.randn(64, dtype=torch.float64, requires_grad=True) * 4
+    assert torch.autograd.gradcheck(mish, (double.detach().requires_grad_(),))
