@@ -447,7 +447,9 @@ def frozen_copy(policy: DiffusionPolicy) -> DiffusionPolicy:
 # denoising step, and this machine's BLAS streams them at ~5 GB/s in that shape. Running each
 # conv as one dynamically quantized int8 GEMM (torch's fbgemm/x86 kernels: int8 weights with a
 # scale per output channel, activations quantized per call) reads 4x fewer bytes: 21 ms a call
-# instead of 61, and 13 ms once a TorchScript trace removes eager Python's per-op cost.
+# instead of 61, 13 ms once a TorchScript trace removes eager Python's per-op cost, and ~12 ms
+# with FiLM precomputed (Int8NoiseNet). Read bottom-up: the int8 layers, the swap that puts them
+# in, the per-shape trace, then the UNet wrapper that to_int8() uses.
 
 
 def int8_available() -> bool:

@@ -50,13 +50,17 @@ class Mish(nn.Module):
     """``nn.Mish`` (``x tanh(softplus(x))``, Misra 2019), computed from one ``exp`` on the CPU.
 
     torch's CPU ``mish`` kernel is scalar in some builds: there, Mish forward and backward took
-    20% of the cpu preset's training step, and this version cuts that by half. Elsewhere (CUDA,
-    MPS) it is ``F.mish``. No parameters: state dicts are those of ``nn.Mish``.
+    20% of the cpu preset's training step, and this version cuts that by half. Its seven ops
+    cost more than the one kernel below ~4096 elements (40 against 10 us at 512), so small
+    tensors, and other devices (CUDA, MPS), get ``F.mish``. No parameters: state dicts are those
+    of ``nn.Mish``.
     """
+
+    min_numel = 4096  # where the exp form starts to win on this project's CPU (measured)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Any shape -> the same shape."""
-        if x.device.type != "cpu":
+        if x.device.type != "cpu" or x.numel() < self.min_numel:
             return F.mish(x)
         if torch.is_grad_enabled() and x.requires_grad:
             return _MishFunction.apply(x)

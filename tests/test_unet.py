@@ -200,8 +200,9 @@ def test_gradients_reach_every_parameter():
 
 
 def test_mish_and_its_gradient_match_torchs():
-    x = torch.cat([torch.linspace(-60, 60, 4001), torch.tensor([0.0, -1e-8, 19.99, 20.0, 20.01])])
+    x = torch.cat([torch.linspace(-60, 60, 4091), torch.tensor([0.0, -1e-8, 19.99, 20.0, 20.01])])
     mish = Mish()
+    assert x.numel() >= mish.min_numel  # the exp form, not F.mish
     with torch.no_grad():  # the plain-ops path (inference, traces)
         torch.testing.assert_close(mish(x), torch.nn.functional.mish(x), atol=2e-6, rtol=1e-5)
     ours, ref = x.clone().requires_grad_(), x.clone().requires_grad_()
