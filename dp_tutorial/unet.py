@@ -50,20 +50,22 @@ class Mish(nn.Module):
     """``nn.Mish`` (``x tanh(softplus(x))``, Misra 2019), computed from one ``exp`` on the CPU.
 
     torch's CPU ``mish`` kernel is scalar in some builds: there, Mish forward and backward took
-    20% of the cpu preset's training step, and this version cuts that by half. Its seven ops
-    cost more than the one kernel below ~4096 elements (40 against 10 us at 512), so small
-    tensors, and other devices (CUDA, MPS), get ``F.mish``. No parameters: state dicts are those
-    of ``nn.Mish``.
+    20% of the cpu preset's training step, and this version cuts that by half. In inference its
+    seven ops cost more than the one kernel below ~4096 elements (40 against 10 us at 512), so
+    small tensors there, and every tensor on other devices (CUDA, MPS), get ``F.mish``. No
+    parameters: state dicts are those of ``nn.Mish``.
     """
 
-    min_numel = 4096  # where the exp form starts to win on this project's CPU (measured)
+    min_numel = 4096  # inference: where the exp form starts to win on this project's CPU
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Any shape -> the same shape."""
-        if x.device.type != "cpu" or x.numel() < self.min_numel:
+        if x.device.type != "cpu":
             return F.mish(x)
-        if torch.is_grad_enabled() and x.requires_grad:
+        if torch.is_grad_enabled() and x.requires_grad:  # training: one path at every size
             return _MishFunction.apply(x)
+        if x.numel() < self.min_numel:
+            return F.mish(x)
         return _mish_from_exp(x)[2]  # plain ops: what a TorchScript trace can record
 
 

@@ -210,5 +210,7 @@ def test_mish_and_its_gradient_match_torchs():
     mish(ours).backward(grad)  # the hand-written backward
     torch.nn.functional.mish(ref).backward(grad)
     torch.testing.assert_close(ours.grad, ref.grad, atol=2e-6, rtol=1e-5)
+    small = torch.randn(8, requires_grad=True)  # training takes the same path at every size
+    assert mish(small).grad_fn.name().endswith("_MishFunctionBackward")
     double = torch.randn(64, dtype=torch.float64, requires_grad=True) * 4
     assert torch.autograd.gradcheck(mish, (double.detach().requires_grad_(),))
