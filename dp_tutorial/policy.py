@@ -261,7 +261,8 @@ class DiffusionPolicy(nn.Module):
     def _cached_sampler(self, num_inference_steps: int | None, sampler: str | None):
         # Building a scheduler costs 2 ms, as much as a tenth of a fast chunk; DDPM's and
         # DDIM's step() keep no state between calls, so one per setting serves every chunk.
-        key = (sampler or self.config.sampler, num_inference_steps)
+        # The config's defaults are part of the key: None means whatever they are now.
+        key = (sampler, num_inference_steps, self.config.sampler, self.config.num_inference_steps)
         cache = self.__dict__.setdefault("_samplers", {})
         if key not in cache:
             cache[key] = self.make_sampler(num_inference_steps, sampler)

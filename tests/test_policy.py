@@ -295,6 +295,14 @@ def test_samplers_are_built_once_per_setting(keypoint_policy):
         assert out["trajectory"].shape[0] == steps + 1
     cached = keypoint_policy._cached_sampler
     assert cached(3, None) is cached(3, None) and cached(3, "ddpm") is not cached(3, None)
+    default = keypoint_policy.config.num_inference_steps
+    keypoint_policy.predict_action(obs)  # caches the sampler for the current default
+    try:  # a changed default is seen, not the sampler cached for the old one
+        keypoint_policy.config.num_inference_steps = default + 1
+        out = keypoint_policy.predict_action(obs, return_trajectory=True)
+        assert out["trajectory"].shape[0] == default + 2
+    finally:
+        keypoint_policy.config.num_inference_steps = default
 
 
 @needs_int8
