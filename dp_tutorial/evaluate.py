@@ -27,7 +27,7 @@ import torch
 from tqdm.auto import tqdm
 
 from dp_tutorial.env import PushTEnv
-from dp_tutorial.policy import DiffusionPolicy, int8_available
+from dp_tutorial.policy import DiffusionPolicy
 from dp_tutorial.video import write_gif, write_mp4
 
 PAPER_START_SEED = 100_000  # the paper's 50 test seeds are 100000 .. 100049
@@ -187,10 +187,10 @@ def main(argv: list[str] | None = None) -> int:
         device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
         policy = DiffusionPolicy.load(args.ckpt, use_ema=not args.raw).to(device)
         if args.int8:
-            if not int8_available():
-                raise ValueError(f"--int8: torch {torch.__version__} lacks the fbgemm/x86 "
-                                 "int8 kernels; run without --int8")
-            policy = policy.to_int8()
+            try:
+                policy = policy.to_int8()
+            except RuntimeError as err:  # this torch lacks the int8 kernels
+                raise ValueError(f"--int8: {err}; run without --int8") from err
         metrics = evaluate(policy, cfg, out=args.out, progress=not args.no_progress)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -333,8 +333,8 @@ class DiffusionPolicy(nn.Module):
             raise ValueError(f"int8 inference runs on the CPU; this policy is on {self.device}")
         if not int8_available():
             raise RuntimeError(
-                f"torch {torch.__version__} lacks the dynamic int8 kernels (fbgemm/x86 engine, "
-                f"engines here: {torch.backends.quantized.supported_engines})"
+                f"torch {torch.__version__} lacks the fbgemm/x86 int8 kernels (dynamic "
+                f"quantization; engines here: {torch.backends.quantized.supported_engines})"
             )
         clone = frozen_copy(self)
         clone.noise_pred_net = Int8NoiseNet(clone.noise_pred_net, self.config.num_train_timesteps)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-import dp_tutorial.evaluate
+import dp_tutorial.policy
 from dp_tutorial.evaluate import EvalConfig, evaluate, main, stack_history
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig, int8_available
 
@@ -88,7 +88,7 @@ def test_cli_int8_runs_the_quantized_copy(policy, tmp_path):
 
 def test_cli_int8_without_the_kernels_is_a_one_line_error(policy, tmp_path, monkeypatch, capsys):
     path = policy.save(tmp_path / "policy.pt")
-    monkeypatch.setattr(dp_tutorial.evaluate, "int8_available", lambda: False)
+    monkeypatch.setattr(dp_tutorial.policy, "int8_available", lambda: False)
     assert main(["--ckpt", str(path), "--out", str(tmp_path / "e"), "--int8"]) == 1
     assert "lacks the fbgemm/x86 int8 kernels" in capsys.readouterr().err
     assert not (tmp_path / "e").exists()  # nothing written
