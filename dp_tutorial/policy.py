@@ -324,10 +324,11 @@ class DiffusionPolicy(nn.Module):
     def to_int8(self) -> DiffusionPolicy:
         """A copy for CPU inference whose UNet runs int8 GEMMs (see :class:`Int8NoiseNet`).
 
-        About 4x faster at batch 1 for the paper-size policy, none at batch 50 (README). On the
-        trained cpu preset the predicted noise moves by 2-5% (diffusion steps 10-99), and
-        success over 100 episodes was unchanged. An image policy's encoder runs channels-last,
-        its last stage's convolutions as int8 GEMMs, from a trace per input shape.
+        About 5x faster at batch 1 for the paper-size image policy (DDIM-10: 680 -> 140 ms),
+        little at batch 50 (README). On the trained cpu preset the predicted noise moves by
+        2.4-2.8% (diffusion steps 0-99), and success over 200 episodes did not change beyond
+        noise. An image policy's encoder runs channels-last, its last stage's convolutions as
+        int8 GEMMs, from a trace per input shape.
         """
         if self.device.type != "cpu":
             raise ValueError(f"int8 inference runs on the CPU; this policy is on {self.device}")

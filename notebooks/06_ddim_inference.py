@@ -181,8 +181,8 @@ plt.show()
 # - Acting is denoising: Gaussian noise becomes a 16-step plan in K network calls, conditioned on
 #   the encoded observation (computed once per chunk).
 # - DDIM reuses the DDPM-trained network with 10x fewer steps; latency scales with the steps.
-# - On a CPU at batch 1, reading weights is the cost: int8 weights and a trace make a chunk
-#   about 4x faster for the paper-size policy.
+# - On a CPU at batch 1, reading weights is the cost: int8 weights, precomputed FiLM and a trace
+#   make a chunk about 5x faster for the paper-size policy.
 # - Samples from one observation can form several modes: the policy represents a distribution.
 # - Receding horizon: execute 8 of the 16 actions, observe, re-plan; batching the environments
 #   makes evaluation of 50 episodes one network call per decision.
