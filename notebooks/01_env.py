@@ -9,7 +9,8 @@
 # 3. how an action moves the agent (PD control, 10 physics steps per action),
 # 4. the reward: how much of the goal the block covers,
 # 5. a random-action rollout,
-# 6. a replay of a real human demonstration, with its video, against the recorded trajectory.
+# 6. a replay of a real human demonstration, with its video, against the recorded trajectory,
+# 7. how close the demonstrators came to the success threshold.
 #
 # Everything runs from `dp_tutorial.env` (pymunk physics, shapely geometry, OpenCV drawing).
 
@@ -213,6 +214,33 @@ plt.tight_layout()
 plt.show()
 
 # %% [markdown]
+# ## 7. How close did the demonstrators get?
+#
+# Success in the paper's protocol means coverage above 0.95. Replaying every demonstration to
+# its last action shows where the humans stopped: a median of about 0.90 coverage, and only 7 of
+# the 206 episodes pass 0.95 (the test suite checks both figures). So the data teaches a
+# policy to reach "almost"; the last five percent is never shown. A policy with a high success
+# rate has to do better than its teachers, by continuing to nudge the T where they let go.
+
+# %%
+all_states, all_actions = root["data/state"][:], root["data/action"][:]
+starts = np.r_[0, episode_ends[:-1]]
+n_demos = 20 if SMOKE else len(episode_ends)
+final_coverage = np.array([
+    pusht.coverage(pusht.replay(all_states[s], all_actions[s:e])[0][-1, 2:5])
+    for s, e in zip(starts[:n_demos], episode_ends[:n_demos], strict=True)
+])  # (n_demos,): coverage after each demonstration's last action
+print(f"{n_demos} demonstrations: median final coverage {np.median(final_coverage):.3f}, "
+      f"{np.sum(final_coverage > pusht.SUCCESS_COVERAGE)} above {pusht.SUCCESS_COVERAGE}")
+fig, ax = plt.subplots(figsize=(6, 3))
+ax.hist(final_coverage, bins=20, color="gray")
+ax.axvline(pusht.SUCCESS_COVERAGE, color="red", ls="--", label="success threshold")
+ax.set(xlabel="coverage after the last action", ylabel="demonstrations")
+ax.legend()
+plt.tight_layout()
+plt.show()
+
+# %% [markdown]
 # ## What we learned
 #
 # - Push-T is a 512 x 512 world (x right, y down) with a kinematic disc and a T-shaped block;
@@ -225,3 +253,4 @@ plt.show()
 #   position: the inputs the policies of the next notebooks consume.
 # - The environment reproduces the human demonstrations almost exactly when it replays their
 #   actions, so what a policy learns from the data transfers to this simulator.
+# - The demonstrations stop at about 0.90 coverage; only 7 of 206 reach the 0.95 of success.

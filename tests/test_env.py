@@ -47,6 +47,23 @@ def test_replay_reproduces_recorded_states(pusht_arrays):
         assert set(np.flatnonzero(errors >= 1.0)) <= {50}
 
 
+def test_demonstrations_end_short_of_success(pusht_arrays):
+    """Replayed to their last action, the demonstrations cover a median 0.90 of the goal: only
+    7 of 206 pass the 0.95 that counts as success. A policy that succeeds does better than its
+    teachers did (README, Results); a coverage formula that drifted would move these numbers."""
+    state, action = pusht_arrays["state"], pusht_arrays["action"]
+    env, final = PushTEnv(), []
+    for start, end in _episodes(pusht_arrays):
+        env.reset(options={"reset_to_state": state[start]})
+        for a in action[start:end]:
+            *_, info = env.step(a)
+        final.append(info["coverage"])
+    final = np.array(final)
+    assert 0.88 < np.median(final) < 0.92, np.median(final)
+    assert final.min() > 0.85, final.min()  # every demonstration got close
+    assert np.sum(final > pusht.SUCCESS_COVERAGE) <= 10, np.sort(final)[-12:]
+
+
 def test_keypoints_match_recorded_keypoints(pusht_arrays):
     poses = pusht_arrays["state"][:, 2:5].astype(np.float64)
     predicted = np.stack([block_keypoints(p) for p in poses])  # (N, 9, 2)
