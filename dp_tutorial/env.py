@@ -88,6 +88,9 @@ BUILD_AT_DEFAULT_POSES = tuple(int(v) for v in pymunk.version.split(".")[:2]) < 
 
 GOAL_POSE = (256.0, 256.0, math.pi / 4)  # x, y, angle of the T's body origin
 SUCCESS_COVERAGE = 0.95  # terminated above this; reward = clip(coverage / 0.95, 0, 1)
+# Where the human demonstrations stop: the median coverage after their last action (only 7 of
+# the 206 pass SUCCESS_COVERAGE; tests/test_env.py). Success means doing better than that.
+DEMO_END_COVERAGE = 0.90
 
 # The dataset's 9 block keypoints in the T's body frame, in the order of `data/keypoint`.
 # Fitted once by least squares over all 25,650 frames (each frame's keypoints rotated back by the

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from dp_tutorial.env import PushTEnv
+from dp_tutorial.env import DEMO_END_COVERAGE, PushTEnv
 from dp_tutorial.policy import DiffusionPolicy
 from dp_tutorial.video import write_gif, write_mp4
 
@@ -78,7 +78,10 @@ def run_episodes(policy: DiffusionPolicy, seeds: list[int], cfg: EvalConfig,
         histories.append(deque([obs] * pcfg.obs_horizon, maxlen=pcfg.obs_horizon))
         if seed in record:
             frames[seed] = [env.render()]
-    results = [{"seed": s, "max_reward": 0.0, "success": False, "steps": 0} for s in seeds]
+    # steps_to_demo_coverage: the first step at the demonstrations' final coverage (0.90), None if
+    # never; success needs the last 5% beyond it, which the data never shows.
+    results = [{"seed": s, "max_reward": 0.0, "success": False, "steps": 0,
+                "steps_to_demo_coverage": None} for s in seeds]
     active = list(range(len(seeds)))
     while active:
         obs_batch = stack_history([histories[i] for i in active], pcfg.obs_type)
@@ -89,9 +92,12 @@ def run_episodes(policy: DiffusionPolicy, seeds: list[int], cfg: EvalConfig,
         for row, i in enumerate(active):
             env, result = envs[i], results[i]
             for action in chunk[row]:
-                obs, reward, terminated, truncated, _ = env.step(action)
+                obs, reward, terminated, truncated, info = env.step(action)
                 histories[i].append(obs)
                 result["steps"] += 1
+                reached = info["coverage"] >= DEMO_END_COVERAGE
+                if reached and result["steps_to_demo_coverage"] is None:
+                    result["steps_to_demo_coverage"] = result["steps"]
                 result["max_reward"] = max(result["max_reward"], float(reward))
                 result["success"] |= bool(terminated)
                 if result["seed"] in frames:
@@ -130,6 +136,8 @@ def evaluate(policy: DiffusionPolicy, cfg: EvalConfig | None = None, out: str | 
     metrics = {
         "mean_max_reward": float(np.mean([r["max_reward"] for r in results])),
         "success_rate": float(np.mean([r["success"] for r in results])),
+        "demo_coverage_rate": float(np.mean([r["steps_to_demo_coverage"] is not None
+                                             for r in results])),
         "episodes": results,
         # The sampler predict_action used, so its defaults are decided in one place.
         "num_inference_steps": len(
@@ -196,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     print(f"mean max reward {metrics['mean_max_reward']:.3f}, success "
-          f"{metrics['success_rate']:.0%} over {cfg.episodes} episodes "
+          f"{metrics['success_rate']:.0%} (the demonstrations' final {DEMO_END_COVERAGE:.2f} "
+          f"coverage: {metrics['demo_coverage_rate']:.0%}) over {cfg.episodes} episodes "
           f"({metrics['sampler']}-{metrics['num_inference_steps']}, {metrics['seconds']:.0f} s); "
           f"wrote {Path(args.out) / 'metrics.json'}")
     return 0

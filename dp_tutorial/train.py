@@ -119,8 +119,10 @@ def make_config(preset: str, obs_type: str, out: str, **overrides) -> TrainConfi
         # 27 and 38. Over 200 episodes with DDPM-100 that gave 36%, 44% and 46% success (score
         # 0.954, 0.961, 0.971; README, Results), so the narrowest. unet.Mish (one exp, its own
         # backward) then cut an epoch from 40 to 37 s: 42 epochs (15,624 steps) in the budget.
-        # DDPM-100 sampling is the default: on this briefly trained network it beats DDIM-10
-        # (46% against 42% success over 200 episodes, score 0.971 against 0.937).
+        # Batches of 128 (lr 7e-4, 57 epochs) and 256 (lr 1e-3, 70 epochs) fill the same budget
+        # on this net and tied with it: 98 of 200 successes each, against 91 and 103 for two
+        # seeds at 64. DDPM-100 sampling is the default: on this briefly trained network it
+        # beats DDIM-10 (46% against 42% success over 200 episodes, score 0.971 against 0.937).
         policy = PolicyConfig(
             obs_type=obs_type, down_dims=(32, 64, 128), diffusion_step_embed_dim=64,
             sampler="ddpm", num_inference_steps=100,

@@ -59,7 +59,7 @@ def test_demonstrations_end_short_of_success(pusht_arrays):
             *_, info = env.step(a)
         final.append(info["coverage"])
     final = np.array(final)
-    assert 0.88 < np.median(final) < 0.92, np.median(final)
+    assert abs(np.median(final) - pusht.DEMO_END_COVERAGE) < 0.02, np.median(final)
     assert final.min() > 0.85, final.min()  # every demonstration got close
     assert np.sum(final > pusht.SUCCESS_COVERAGE) <= 10, np.sort(final)[-12:]
 

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import dp_tutorial.policy
+from dp_tutorial.env import GOAL_POSE, PushTEnv
 from dp_tutorial.evaluate import EvalConfig, evaluate, main, stack_history
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig, int8_available
 
@@ -92,3 +93,23 @@ def test_cli_int8_without_the_kernels_is_a_one_line_error(policy, tmp_path, monk
     assert main(["--ckpt", str(path), "--out", str(tmp_path / "e"), "--int8"]) == 1
     assert "lacks the fbgemm/x86 int8 kernels" in capsys.readouterr().err
     assert not (tmp_path / "e").exists()  # nothing written
+
+
+def test_steps_to_demo_coverage_marks_the_first_step_at_the_demonstrations_level(
+    policy, monkeypatch
+):
+    """An untrained policy never reaches 0.90 coverage (None); a block started on the goal
+    reaches it, and succeeds, on the first step."""
+    far = evaluate(policy, EvalConfig(episodes=2, max_steps=8, videos=0), progress=False)
+    assert all(e["max_reward"] < 0.90 / 0.95 for e in far["episodes"])  # the premise
+    assert [e["steps_to_demo_coverage"] for e in far["episodes"]] == [None, None]
+    assert far["demo_coverage_rate"] == 0.0
+
+    on_goal = np.array([60.0, 60.0, *GOAL_POSE])  # agent in a corner, block on the goal
+    monkeypatch.setattr(PushTEnv, "_draw_start_state", lambda self, seed: on_goal)
+    # legacy=False: the legacy order would rotate the block about its CoG, off the goal.
+    near = evaluate(policy, EvalConfig(episodes=2, max_steps=8, videos=0, legacy=False),
+                    progress=False)
+    assert [(e["steps_to_demo_coverage"], e["success"], e["steps"]) for e in near["episodes"]] \
+        == [(1, True, 1), (1, True, 1)]
+    assert near["demo_coverage_rate"] == 1.0
