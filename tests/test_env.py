@@ -20,15 +20,27 @@ def _episodes(arrays):
 # ---- real data ---------------------------------------------------------------------------------
 
 
-def test_replay_reproduces_recorded_states(pusht_arrays):
-    """Recorded actions from the recorded first state give back the recorded states."""
+@pytest.fixture(scope="module")
+def demo_replays(pusht_arrays):
+    """Every demonstration replayed once, from its recorded first state through all its recorded
+    actions: ``(first obs, first info, [env.step(a) for each action])`` per episode."""
     state, action = pusht_arrays["state"], pusht_arrays["action"]
-    recorded_contacts = pusht_arrays["n_contacts"][:, 0]
-    env, errors, contacts_agree = PushTEnv(), [], []
+    env, replays = PushTEnv(), []
     for start, end in _episodes(pusht_arrays):
         obs, info = env.reset(options={"reset_to_state": state[start]})
+        replays.append((obs, info, [env.step(a) for a in action[start:end]]))
+    return replays
+
+
+def test_replay_reproduces_recorded_states(pusht_arrays, demo_replays):
+    """Recorded actions from the recorded first state give back the recorded states."""
+    state = pusht_arrays["state"]
+    recorded_contacts = pusht_arrays["n_contacts"][:, 0]
+    errors, contacts_agree = [], []
+    for (start, end), (obs, info, steps) in zip(_episodes(pusht_arrays), demo_replays,
+                                                 strict=True):
         np.testing.assert_allclose(obs[:4], state[start, :4], atol=1e-4)  # placed where asked
-        steps = [env.step(a) for a in action[start : end - 1]]
+        steps = steps[:-1]  # the last action leads past the last recorded state
         replayed = np.stack([s[0] for s in steps])  # (T - 1, 5)
         errors.append(np.abs(replayed[:, :4] - state[start + 1 : end, :4]).max())
         contacts = [info["n_contacts"]] + [s[4]["n_contacts"] for s in steps]
@@ -47,18 +59,11 @@ def test_replay_reproduces_recorded_states(pusht_arrays):
         assert set(np.flatnonzero(errors >= 1.0)) <= {50}
 
 
-def test_demonstrations_end_short_of_success(pusht_arrays):
+def test_demonstrations_end_short_of_success(demo_replays):
     """Replayed to their last action, the demonstrations cover a median 0.90 of the goal: only
     7 of 206 pass the 0.95 that counts as success. A policy that succeeds does better than its
     teachers did (README, Results); a coverage formula that drifted would move these numbers."""
-    state, action = pusht_arrays["state"], pusht_arrays["action"]
-    env, final = PushTEnv(), []
-    for start, end in _episodes(pusht_arrays):
-        env.reset(options={"reset_to_state": state[start]})
-        for a in action[start:end]:
-            *_, info = env.step(a)
-        final.append(info["coverage"])
-    final = np.array(final)
+    final = np.array([steps[-1][4]["coverage"] for _, _, steps in demo_replays])
     assert abs(np.median(final) - pusht.DEMO_END_COVERAGE) < 0.02, np.median(final)
     assert final.min() > 0.85, final.min()  # every demonstration got close
     assert np.sum(final > pusht.SUCCESS_COVERAGE) <= 10, np.sort(final)[-12:]

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import dp_tutorial.policy
-from dp_tutorial.env import GOAL_POSE, PushTEnv
+from dp_tutorial.env import DEMO_END_COVERAGE, GOAL_POSE, SUCCESS_COVERAGE, PushTEnv
 from dp_tutorial.evaluate import EvalConfig, evaluate, main, stack_history
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig, int8_available
 
@@ -101,7 +101,8 @@ def test_steps_to_demo_coverage_marks_the_first_step_at_the_demonstrations_level
     """An untrained policy never reaches 0.90 coverage (None); a block started on the goal
     reaches it, and succeeds, on the first step."""
     far = evaluate(policy, EvalConfig(episodes=2, max_steps=8, videos=0), progress=False)
-    assert all(e["max_reward"] < 0.90 / 0.95 for e in far["episodes"])  # the premise
+    below = DEMO_END_COVERAGE / SUCCESS_COVERAGE  # the reward at the demonstrations' level
+    assert all(e["max_reward"] < below for e in far["episodes"])  # the premise
     assert [e["steps_to_demo_coverage"] for e in far["episodes"]] == [None, None]
     assert far["demo_coverage_rate"] == 0.0
 
