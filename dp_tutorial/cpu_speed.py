@@ -22,6 +22,7 @@ trace, the UNet with FiLM precomputed, and last the inference policy that ``to_i
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import torch
@@ -29,7 +30,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from dp_tutorial.policy import DiffusionPolicy
-from dp_tutorial.unet import ConditionalResidualBlock1D, ConditionalUnet1D
+from dp_tutorial.unet import ConditionalResidualBlock1D, ConditionalUnet1D, Conv1dBlock
 
 # -----------------------------------------------------------------------------------------------
 # Mish from one exp.
@@ -83,6 +84,162 @@ def use_fast_mish(module: nn.Module) -> nn.Module:
         else:
             use_fast_mish(child)
     return module
+
+
+# -----------------------------------------------------------------------------------------------
+# Training: the UNet on time-major activations, compiled.
+#
+# At the cpu preset's sizes a training step is about a thousand small ops, so the framework's
+# cost per op outweighs the arithmetic, and oneDNN's 1-D convolutions at these shapes run at half
+# the speed of a plain matmul. So for training the same UNet runs on ``(B, T, C)`` activations:
+# each convolution is its windows of ``K`` steps laid side by side and one matmul, and
+# ``torch.compile`` fuses GroupNorm, Mish and FiLM into a few loops. The parameters are the
+# reference modules' own, so checkpoints are unchanged.
+
+
+def _conv(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+    """``nn.Conv1d`` on time-major ``x (B, T, C_in) -> (B, T', C_out)``: one matmul."""
+    weight = conv.weight  # (C_out, C_in, K)
+    k, stride, pad = weight.shape[2], conv.stride[0], conv.padding[0]
+    if k == 1:
+        return F.linear(x, weight[:, :, 0], conv.bias)
+    x = F.pad(x, (0, 0, pad, pad))  # (B, T + 2 pad, C_in)
+    steps = (x.shape[1] - k) // stride + 1  # T'
+    windows = torch.cat([x[:, i : i + stride * (steps - 1) + 1 : stride] for i in range(k)],
+                        dim=2)  # (B, T', K * C_in): step t's window, step-major
+    return F.linear(windows, weight.permute(0, 2, 1).flatten(1), conv.bias)  # (B, T', C_out)
+
+
+def _conv_transpose(x: torch.Tensor, conv: nn.ConvTranspose1d) -> torch.Tensor:
+    """``nn.ConvTranspose1d`` on time-major ``x (B, T, C_in) -> (B, T_out, C_out)``: spread the
+    inputs ``stride`` apart with zeros between, then the flipped kernel as a plain convolution."""
+    weight = conv.weight  # (C_in, C_out, K)
+    k, stride, pad = weight.shape[2], conv.stride[0], conv.padding[0]
+    batch, steps, channels = x.shape
+    spread = x.new_zeros(batch, (steps - 1) * stride + 1, channels)
+    spread[:, ::stride] = x  # (B, (T - 1) stride + 1, C_in)
+    edge = k - 1 - pad
+    spread = F.pad(spread, (0, 0, edge, edge + conv.output_padding[0]))
+    windows = torch.cat([spread[:, i : spread.shape[1] - k + 1 + i] for i in range(k)], dim=2)
+    flipped = weight.flip(2).permute(1, 2, 0).flatten(1)  # (C_out, K * C_in)
+    return F.linear(windows, flipped, conv.bias)  # (B, T_out, C_out)
+
+
+def _norm_mish(x: torch.Tensor, norm: nn.GroupNorm) -> torch.Tensor:
+    """GroupNorm then Mish on time-major ``(B, T, C)``; a group is ``C / G`` adjacent channels
+    over all steps, as in the reference's ``(B, C, T)``."""
+    batch, steps, channels = x.shape
+    grouped = x.view(batch, steps, norm.num_groups, channels // norm.num_groups)
+    var, mean = torch.var_mean(grouped, dim=(1, 3), keepdim=True, correction=0)
+    x = ((grouped - mean) * torch.rsqrt(var + norm.eps)).view(batch, steps, channels)
+    return F.mish(x * norm.weight + norm.bias)
+
+
+def _conv_block(x: torch.Tensor, block: Conv1dBlock) -> torch.Tensor:
+    """``Conv1dBlock`` (conv -> GroupNorm -> Mish) time-major: ``(B, T, C_in) -> (B, T, C_out)``."""
+    conv, norm, _ = block.block
+    return _norm_mish(_conv(x, conv), norm)
+
+
+def _residual_block(x: torch.Tensor, block: ConditionalResidualBlock1D,
+                    film: torch.Tensor) -> torch.Tensor:
+    """``ConditionalResidualBlock1D`` time-major, its FiLM numbers ``(B, 2 C)`` given."""
+    width = block.out_channels
+    h = _conv_block(x, block.blocks[0])  # (B, T, C_in) -> (B, T, C)
+    h = h * film[:, None, :width] + film[:, None, width:]  # scale and shift, as the reference
+    h = _conv_block(h, block.blocks[1])
+    skip = block.residual_conv
+    return h + (x if isinstance(skip, nn.Identity) else _conv(x, skip))
+
+
+def unet_time_major(unet: ConditionalUnet1D, sample: torch.Tensor, timestep,
+                    global_cond: torch.Tensor) -> torch.Tensor:
+    """``unet(sample, timestep, global_cond)`` computed on time-major activations:
+    ``(B, T, A), step, (B, G) -> (B, T, A)``. Every block's FiLM layer reads Mish of the same
+    condition, so one matmul computes them all."""
+    cond = F.mish(unet.condition(timestep, global_cond))  # (B, step_dim + G)
+    blocks = [m for m in unet.modules() if isinstance(m, ConditionalResidualBlock1D)]
+    films = [block.cond_encoder[1] for block in blocks]
+    all_films = F.linear(cond, torch.cat([f.weight for f in films]),
+                         torch.cat([f.bias for f in films]))  # (B, sum of 2 C)
+    film = iter(all_films.split([f.out_features for f in films], dim=1))
+    x, skips = sample, []  # (B, T, A): time-major already
+    for first, second, downsample in unet.down_modules:
+        x = _residual_block(_residual_block(x, first, next(film)), second, next(film))
+        skips.append(x)
+        if not isinstance(downsample, nn.Identity):
+            x = _conv(x, downsample.conv)  # T -> T / 2
+    for block in unet.mid_modules:
+        x = _residual_block(x, block, next(film))
+    for first, second, upsample in unet.up_modules:
+        x = torch.cat([x, skips.pop()], dim=2)  # (B, t, 2 C)
+        x = _residual_block(_residual_block(x, first, next(film)), second, next(film))
+        x = _conv_transpose(x, upsample.conv)  # t -> 2 t
+    x = _conv_block(x, unet.final_conv[0])
+    return _conv(x, unet.final_conv[1])  # (B, T, A)
+
+
+class _TimeMajor(nn.Module):
+    """:func:`unet_time_major` as a module around the UNet, for ``functional_call``."""
+
+    def __init__(self, unet: ConditionalUnet1D):
+        super().__init__()
+        self.unet = unet
+
+    def forward(self, sample, timestep, global_cond):
+        return unet_time_major(self.unet, sample, timestep, global_cond)
+
+
+class _TrainingUnet(ConditionalUnet1D):
+    """What :func:`speed_up_training` turns a UNet into (its class only: its modules and state
+    dict stay as they are). Its parameters are views of one flat parameter (``_flat[0]``), which
+    training optimizes: on the CPU with gradients on, the forward is the compiled
+    :func:`unet_time_major` with the weights sliced from that buffer inside the compiled graph,
+    so backward yields one flat gradient. Everything else runs the reference ``forward``."""
+
+    def forward(self, sample, timestep, global_cond):
+        """``(B, T, A), step, (B, G) -> (B, T, A)``, as ``ConditionalUnet1D``."""
+        if self.training and torch.is_grad_enabled() and sample.device.type == "cpu":
+            return _compiled_step()(_TimeMajor(self), self._flat[0], self._layout,
+                                    sample, timestep, global_cond)
+        return super().forward(sample, timestep, global_cond)
+
+
+def _flat_forward(module, flat, layout, sample, timestep, global_cond):
+    names, shapes, sizes = layout
+    weights = {f"unet.{name}": piece.view(shape)
+               for name, shape, piece in zip(names, shapes, flat.split(sizes), strict=True)}
+    return torch.func.functional_call(module, weights, (sample, timestep, global_cond))
+
+
+@functools.cache
+def _compiled_step():
+    # One static graph per batch shape (the training loop's batches all have one size); the C++
+    # wrapper calls its kernels without Python in between.
+    return torch.compile(_flat_forward, dynamic=False, options={"cpp_wrapper": True})
+
+
+def speed_up_training(policy: nn.Module) -> list[nn.Parameter]:
+    """Train ``policy``'s UNet time-major and compiled on the CPU (see :func:`unet_time_major`)
+    from one flat buffer of its weights, so that AdamW and the EMA update it in one op each.
+
+    The UNet's parameters become views of that buffer (frozen: it is what learns), so the state
+    dict, the reference ``forward`` and the computed function are unchanged. Returns what to
+    optimize: the flat buffer, then any other trainable parameter of ``policy``.
+    """
+    unets = [m for m in policy.modules() if type(m) is ConditionalUnet1D]
+    for unet in unets:
+        names, params = zip(*unet.named_parameters(), strict=True)
+        flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))
+        for p, piece in zip(params, flat.detach().split([p.numel() for p in params]),
+                            strict=True):
+            p.data = piece.view_as(p)
+            p.requires_grad_(False)
+        unet.__class__ = _TrainingUnet  # as torch.nn.utils.parametrize does
+        unet._flat = [flat]  # in a list: not registered, so the state dict keeps its keys
+        unet._layout = (names, [p.shape for p in params], [p.numel() for p in params])
+    rest = [p for p in policy.parameters() if p.requires_grad]
+    return [unet._flat[0] for unet in unets] + rest
 
 
 # -----------------------------------------------------------------------------------------------
