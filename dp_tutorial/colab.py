@@ -4,7 +4,8 @@ load them into this project's ``DiffusionPolicy``.
 The Colab released two 100-epoch checkpoints on Google Drive: a state policy (the bare UNet's
 state dict) and an image policy (``vision_encoder.*`` and ``noise_pred_net.*``). Their names and
 shapes match ``unet.py`` and ``vision.py`` exactly, so loading is a renaming. The files hold
-weights only: the normalization statistics come from the dataset, as in the Colab.
+weights only: the normalization statistics come from the dataset, as in the Colab (read only
+by ``trained_policy``, which imports the dataset when it needs it).
 """
 
 from __future__ import annotations
@@ -12,8 +13,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from dp_tutorial.dataset import gdown_download
-from dp_tutorial.files import safe_torch_load
+from dp_tutorial.files import atomic_path, safe_torch_load
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
 
 COLAB_WEIGHTS = {
@@ -54,21 +54,17 @@ def download_colab_weights(obs_type: str, folder: str | os.PathLike = "data") ->
     target = Path(folder) / name
     if target.is_file():
         return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    partial = target.with_name(f".{name}.part")
+    from dp_tutorial.store import gdown_download  # the one downloader (zarr only when used)
+
     try:
-        gdown_download(file_id, partial)
-        if not partial.is_file():
-            raise ConnectionError("gdown wrote nothing")
-        os.replace(partial, target)
+        with atomic_path(target) as partial:  # a failed or interrupted download keeps nothing
+            gdown_download(file_id, partial)
     except (ConnectionError, ImportError) as error:  # offline, Drive's quota page: what to do
         raise ConnectionError(
             f"could not download the Colab's {name} (Google Drive id {file_id}): "
             f"{str(error).splitlines()[0] if str(error) else type(error).__name__}. "
             f"Offline? Put the file at {target} by hand."
         ) from None
-    finally:  # also on Ctrl-C: no partial file stays behind
-        partial.unlink(missing_ok=True)
     return target
 
 
@@ -77,7 +73,6 @@ def load_colab_policy(
     stats: dict,
     path: str | os.PathLike | None = None,
     download_dir: str | os.PathLike = "data",
-    image_scale: float = 1.0,
 ) -> DiffusionPolicy:
     """A DiffusionPolicy holding the Colab's published weights (downloaded when ``path`` is None).
 
@@ -89,7 +84,7 @@ def load_colab_policy(
     if path is None:
         path = download_colab_weights(obs_type, download_dir)
     state_dict = safe_torch_load(path, what="Colab checkpoint")
-    config = PolicyConfig(obs_type=obs_type, num_inference_steps=10, image_scale=image_scale)
+    config = PolicyConfig(obs_type=obs_type, num_inference_steps=10)
     policy = DiffusionPolicy(config, stats)
     policy.load_state_dict(colab_state_dict_to_policy(state_dict, obs_type), strict=True)
     return policy.eval()
@@ -110,7 +105,8 @@ def trained_policy(checkpoints=("runs/cpu/last.pt",), colab: bool = True,
     tried = [f"no {p}" for p in checkpoints]
     if colab:
         try:
-            from dp_tutorial.dataset import PushTStateDataset, get_data_path
+            from dp_tutorial.dataset import PushTStateDataset
+            from dp_tutorial.store import get_data_path
 
             weights = download_colab_weights("state", download_dir)
             stats = PushTStateDataset(get_data_path(data), obs_type="state").stats

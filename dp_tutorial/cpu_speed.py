@@ -22,6 +22,7 @@ trace, the UNet with FiLM precomputed, and last the inference policy that ``to_i
 
 from __future__ import annotations
 
+import copy
 import functools
 import warnings
 
@@ -159,7 +160,7 @@ def unet_time_major(unet: ConditionalUnet1D, sample: torch.Tensor, timestep,
     condition, so one matmul computes them all."""
     cond = F.mish(unet.condition(timestep, global_cond))  # (B, step_dim + G)
     blocks = [m for m in unet.modules() if isinstance(m, ConditionalResidualBlock1D)]
-    films = [block.cond_encoder[1] for block in blocks]
+    films = [block.film_layer() for block in blocks]
     all_films = F.linear(cond, torch.cat([f.weight for f in films]),
                          torch.cat([f.bias for f in films]))  # (B, sum of 2 C)
     film = iter(all_films.split([f.out_features for f in films], dim=1))
@@ -380,7 +381,22 @@ def quantize_int8(module: nn.Module, min_conv2d_weights: int | None = None) -> n
     return module
 
 
-class TracedPerShape(nn.Module):
+class _InferenceOnly(nn.Module):
+    """A module of an int8 copy: it refuses to train and to be saved (its int8 weights are not
+    the fp32 ones a checkpoint holds), saying what to do instead."""
+
+    def train(self, mode: bool = True):
+        if mode:
+            raise ValueError("an int8 inference copy (to_int8()) cannot train; train the fp32 "
+                             "policy")
+        return super().train(False)
+
+    def state_dict(self, *args, **kwargs):
+        raise ValueError("this is an int8 inference copy (to_int8()); save the fp32 policy it "
+                         "was made from")
+
+
+class TracedPerShape(_InferenceOnly):
     """``module(*tensors)`` run through TorchScript, one frozen trace per input shape and dtype.
 
     A trace replays the graph without eager Python's per-op cost, which is a large share of
@@ -432,7 +448,7 @@ class _Denoise(nn.Module):
         return self.unet.denoise(sample, films)
 
 
-class Int8UNet(nn.Module):
+class Int8UNet(_InferenceOnly):
     """A ``ConditionalUnet1D`` for CPU inference: int8 convolutions, FiLM precomputed, traced.
 
     Each residual block's FiLM layer computes ``W [mish(step embedding); mish(global_cond)] + b``
@@ -456,7 +472,7 @@ class Int8UNet(nn.Module):
         step_weights, step_biases, obs_weights, start = [], [], [], 0
         with torch.no_grad():
             for block in [m for m in unet.modules() if isinstance(m, ConditionalResidualBlock1D)]:
-                linear = block.cond_encoder[1]  # Mish -> Linear(step_dim + G, 2 C)
+                linear = block.film_layer()  # Linear(step_dim + G, 2 C) after a Mish
                 step_weights.append(linear.weight[:, :step_dim].clone())  # (2 C, step_dim)
                 step_biases.append(linear.bias.clone())  # (2 C,)
                 obs_weights.append(linear.weight[:, step_dim:].clone())  # (2 C, G)
@@ -497,12 +513,6 @@ class Int8UNet(nn.Module):
 
     def forward(self, sample: torch.Tensor, timestep, global_cond: torch.Tensor) -> torch.Tensor:
         """``(B, T, A), step, (B, G) -> (B, T, A)``, as ``ConditionalUnet1D``."""
-        if global_cond.ndim != 2 or global_cond.shape[1] != self.global_cond_dim:
-            raise ValueError(f"global_cond must be (B, global_cond_dim)=(B, "
-                             f"{self.global_cond_dim}), got {tuple(global_cond.shape)}")
-        if sample.ndim != 3 or sample.shape[0] != global_cond.shape[0]:
-            raise ValueError(f"sample must be (B, T, A) with B={global_cond.shape[0]} as in "
-                             f"global_cond, got {tuple(sample.shape)}")
         if global_cond is not self._cond:  # a new chunk: its observation's share, once
             self._cond, self._cond_films = global_cond, self.obs_films(F.mish(global_cond))
         films = self._steps_films(timestep, sample.shape[0], sample.device)  # (B|1, F)
@@ -510,54 +520,17 @@ class Int8UNet(nn.Module):
 
 
 # -----------------------------------------------------------------------------------------------
-# The entry point.
+# The inference entry point: the same policy with its networks swapped.
 
 
-class Int8Policy(DiffusionPolicy):
-    """A ``DiffusionPolicy`` for batch-1 CPU inference, made by :func:`to_int8`; not trainable,
-    not saveable (save the fp32 policy it was made from)."""
+def to_int8(policy: DiffusionPolicy) -> DiffusionPolicy:
+    """An int8 copy of ``policy`` for CPU inference (the original is untouched): the same
+    ``DiffusionPolicy`` built with other modules.
 
-    is_int8 = True
-
-    def __init__(self, policy: DiffusionPolicy):
-        super().__init__(policy.config, policy.stats)
-        self.load_state_dict(policy.state_dict())
-        self.requires_grad_(False).eval()
-        cfg = self.config
-        self.noise_pred_net = Int8UNet(self.noise_pred_net, cfg.num_train_timesteps,
-                                       whole_steps=cfg.objective != "flow")
-        if self.obs_encoder is not None:  # ResNet-18's last stage (3x3 maps at 96x96) as int8
-            encoder = self.obs_encoder.to(memory_format=torch.channels_last)
-            self.obs_encoder = TracedPerShape(quantize_int8(encoder, min_conv2d_weights=2**20))
-        self._samplers: dict[tuple, object] = {}
-
-    def make_sampler(self, num_inference_steps: int | None = None, sampler: str | None = None):
-        """Built once per setting: DDPM's and DDIM's ``step`` keep no state between calls
-        (flow's Euler scheduler counts its steps, so it is built anew each chunk)."""
-        key = (sampler, num_inference_steps, self.config.sampler, self.config.num_inference_steps)
-        if (sampler or self.config.sampler) == "euler":
-            return super().make_sampler(num_inference_steps, sampler)
-        if key not in self._samplers:
-            self._samplers[key] = super().make_sampler(num_inference_steps, sampler)
-        return self._samplers[key]
-
-    def train(self, mode: bool = True):
-        if mode:
-            raise ValueError("an int8 inference copy (to_int8()) cannot train; train the fp32 "
-                             "policy")
-        return super().train(False)
-
-    def save(self, *args, **kwargs):
-        raise ValueError("this is an int8 inference copy (to_int8()); save the fp32 policy")
-
-
-def to_int8(policy: DiffusionPolicy) -> Int8Policy:
-    """An int8 copy of ``policy`` for CPU inference (the original is untouched).
-
-    Its UNet's convolutions run as int8 GEMMs with per-channel weight scales, its FiLM layers
-    are precomputed, and it is replayed from a TorchScript trace per input shape; an image
-    policy's encoder runs channels-last with its last ResNet stage in int8. Actions move by
-    int8 rounding only (``tests/test_cpu_speed.py`` bounds it).
+    Its noise network is an :class:`Int8UNet` (int8 GEMMs with per-channel weight scales, FiLM
+    precomputed, replayed from a TorchScript trace per input shape); an image policy's encoder
+    runs channels-last with its last ResNet stage in int8. Actions move by int8 rounding only
+    (``tests/test_cpu_speed.py`` bounds it). The copy refuses to train or to be saved.
     """
     if policy.device.type != "cpu":
         raise ValueError(f"int8 inference runs on the CPU; this policy is on {policy.device}")
@@ -569,4 +542,14 @@ def to_int8(policy: DiffusionPolicy) -> Int8Policy:
             f"torch {torch.__version__} lacks the fbgemm/x86 int8 kernels (dynamic "
             f"quantization; engines here: {torch.backends.quantized.supported_engines})"
         )
-    return Int8Policy(policy)
+    cfg = policy.config
+    unet = Int8UNet(copy.deepcopy(policy.noise_pred_net).requires_grad_(False).eval(),
+                    cfg.num_train_timesteps, whole_steps=cfg.objective != "flow")
+    encoder = None
+    if policy.obs_encoder is not None:  # ResNet-18's last stage (3x3 maps at 96x96) as int8
+        encoder = copy.deepcopy(policy.obs_encoder).requires_grad_(False).eval()
+        encoder = TracedPerShape(quantize_int8(encoder.to(memory_format=torch.channels_last),
+                                               min_conv2d_weights=2**20))
+    int8 = DiffusionPolicy(cfg, policy.stats, noise_net=unet, obs_encoder=encoder,
+                           noise_scheduler=policy.noise_scheduler)
+    return int8.requires_grad_(False).eval()

@@ -1,252 +1,26 @@
-"""Push-T demonstrations for Diffusion Policy (Chi et al., 2023, Sec. II-C, V): find or download the
-zarr store, open it, cut episodes into padded training windows, normalize to [-1, 1], and serve
-the windows as torch Datasets.
+"""Push-T demonstrations as training windows for Diffusion Policy (Chi et al., 2023, Sec. II-C):
+cut episodes into padded windows of the three horizons, normalize them to [-1, 1], and serve
+them as torch Datasets (a leaf: numpy, torch and the ``store``, ``normalize`` and ``horizons``
+leaves).
 
-Read bottom-up: getting and opening the store, then window indexing, normalization, the episode
-split, batch plumbing, and last the two datasets (state/keypoints and image) that assemble them.
-Imports only numpy, zarr and torch (gdown lazily, when a download is needed).
+Read bottom-up: window indexing, the episode split, batch plumbing, then the two datasets
+(state/keypoints and image) that assemble them, and the one DataLoader factory.
 """
 
 from __future__ import annotations
 
 import hashlib
 import operator
-import os
-import tempfile
-import zipfile
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
 import zarr
 from torch.utils.data import DataLoader, Dataset, default_collate
 
-STORE_NAME = "pusht_cchi_v7_replay.zarr"
-ZIP_NAME = f"{STORE_NAME}.zip"
-ENV_VAR = "DP_TUTORIAL_DATA"
-GDRIVE_FILE_ID = "1KY1InLurpMvJDRb14L9NlXT_fEsCvVUq"  # the file the reference Colab downloads
-ZIP_SHA256 = "ab34e86bb104fe7e1710eb3cce98cf85312f728cc684df6b01850ff7a8969b21"
-EXPECTED_LAYOUT = {
-    "meta/episode_ends": "int (E,): exclusive end frame of each episode",
-    "data/state": "float32 (N, 5): agent x, y, block x, y, block angle (pixels, radians)",
-    "data/action": "float32 (N, 2): commanded agent target x, y (pixels)",
-    "data/img": "float32 (N, 96, 96, 3): RGB frames, 0..255",
-    "data/keypoint": "float32 (N, 9, 2): block keypoints (pixels)",
-}
-LAYOUT_TEXT = "\n".join(f"  {key:18s} {what}" for key, what in EXPECTED_LAYOUT.items())
-
-_checkout = Path(__file__).resolve().parent.parent
-# Downloads land in the checkout's data/ (git-ignored); an installed copy uses ./data instead.
-DEFAULT_DATA_DIR = _checkout / "data" if (_checkout / "pyproject.toml").exists() else Path("data")
-
-Downloader = Callable[[str, Path], None]  # (Google Drive file id, destination file) -> None
-
-
-# ---------------------------------------------------------------- getting the data
-
-
-def sha256_of(path: str | os.PathLike) -> str:
-    """Hex sha256 of a file, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def gdown_download(file_id: str, destination: Path) -> None:
-    """The default downloader: gdown with its progress bar (imported only when needed)."""
-    try:
-        import gdown
-    except ImportError as error:
-        raise ImportError("downloading Push-T needs gdown: pip install gdown") from error
-    try:
-        fetched = gdown.download(id=file_id, output=str(destination), quiet=False)
-    except Exception as error:  # requests' network errors, Drive's quota page, ...
-        raise ConnectionError(f"gdown failed: {type(error).__name__}: {error}") from error
-    if fetched is None:
-        raise ConnectionError(f"gdown could not fetch Google Drive file {file_id}")
-
-
-def download_pusht(
-    data_dir: str | os.PathLike = DEFAULT_DATA_DIR,
-    downloader: Downloader | None = None,
-    file_id: str = GDRIVE_FILE_ID,
-    sha256: str = ZIP_SHA256,
-) -> Path:
-    """Download the store zip into ``data_dir``, check its sha256, and only then move it in place.
-
-    The bytes go to a temporary file beside the target and are renamed over it (atomic), so an
-    interrupted or corrupt download never leaves a ``.zarr.zip`` that a later run would load.
-    """
-    data_dir = Path(data_dir)
-    data_dir.mkdir(parents=True, exist_ok=True)
-    target = data_dir / ZIP_NAME
-    handle, partial = tempfile.mkstemp(dir=data_dir, prefix=f".{ZIP_NAME}.", suffix=".part")
-    os.close(handle)
-    partial = Path(partial)
-    try:
-        try:
-            (downloader or gdown_download)(file_id, partial)
-        except OSError as error:  # ConnectionError included: say what to do instead
-            raise ConnectionError(
-                f"could not download Push-T ({error}). Offline? Put {ZIP_NAME} (sha256 {sha256}) "
-                f"in {data_dir.resolve()}, or point ${ENV_VAR} at a folder holding it."
-            ) from error
-        got = sha256_of(partial)
-        if got != sha256:
-            raise ValueError(
-                f"downloaded {ZIP_NAME} has sha256 {got}, expected {sha256}; nothing was kept. "
-                f"Retry, or put a good copy in {data_dir.resolve()}."
-            )
-        os.replace(partial, target)
-    finally:
-        partial.unlink(missing_ok=True)  # after a failure, or a no-op after the rename
-    return target
-
-
-def _store_in(candidate: Path) -> Path | None:
-    """The store at ``candidate`` (a zip, a zarr directory, or a folder holding one), or None."""
-    is_zarr_dir = (candidate / ".zgroup").is_file() or (candidate / "zarr.json").is_file()
-    if candidate.is_file() or is_zarr_dir:
-        return candidate
-    for name in (STORE_NAME, ZIP_NAME):  # prefer the unpacked directory: no zip to inflate
-        if (candidate / name).exists():
-            return candidate / name
-    return None
-
-
-def get_data_path(
-    path: str | os.PathLike | None = None,
-    download: bool = True,
-    downloader: Downloader | None = None,
-) -> Path:
-    """Return a local Push-T store: ``path``, then ``$DP_TUTORIAL_DATA``, then ``data/``.
-
-    Each may name the store itself (``pusht_cchi_v7_replay.zarr`` or ``.zarr.zip``) or a folder
-    holding it. A place you named (argument or variable) that holds no store is an error rather
-    than a silent download. With nothing found, the zip is downloaded into ``data/``
-    (``download=False`` raises instead); ``downloader`` replaces gdown, e.g. in tests.
-    """
-    for source, value in (("path", path), (f"${ENV_VAR}", os.environ.get(ENV_VAR))):
-        if value:
-            found = _store_in(Path(value).expanduser())
-            if found is None:
-                raise FileNotFoundError(
-                    f"{source}={str(value)!r} is neither a zarr store nor a folder holding "
-                    f"{STORE_NAME} or {ZIP_NAME}"
-                )
-            return found
-    found = _store_in(DEFAULT_DATA_DIR)
-    if found is not None:
-        return found
-    if not download:
-        raise FileNotFoundError(
-            f"no Push-T store in {DEFAULT_DATA_DIR.resolve()} and download=False: put {ZIP_NAME} "
-            f"there, or set ${ENV_VAR} to a folder holding it"
-        )
-    return download_pusht(DEFAULT_DATA_DIR, downloader=downloader)
-
-
-# ---------------------------------------------------------------- opening the store
-
-
-def check_layout(root: zarr.Group, where: str = "store") -> zarr.Group:
-    """Raise ValueError naming every array missing from ``root``, then any incomplete one or a
-    disagreement in length; return ``root``."""
-    missing = []
-    for key in EXPECTED_LAYOUT:
-        try:
-            root[key]
-        except KeyError:
-            missing.append(key)
-    if missing:
-        raise ValueError(
-            f"{where} lacks {', '.join(missing)}; a Push-T store holds:\n{LAYOUT_TEXT}"
-        )
-    check_complete(root, where, keys=("meta/episode_ends",))  # it would read as zeros below
-    ends = read_array(root["meta/episode_ends"], where)
-    if ends.ndim != 1 or len(ends) == 0:
-        raise ValueError(f"{where}: meta/episode_ends has shape {ends.shape}; expected (E,) with "
-                         "E >= 1 episodes")
-    n_frames = int(ends[-1])
-    rows = {key: root[key].shape[0] for key in EXPECTED_LAYOUT if key.startswith("data/")}
-    if any(n != n_frames for n in rows.values()):
-        raise ValueError(f"{where}: the last episode ends at frame {n_frames}, but rows are {rows}")
-    return check_complete(root, where)
-
-
-def check_complete(root: zarr.Group, where: str = "store",
-                   keys: Sequence[str] = tuple(EXPECTED_LAYOUT)) -> zarr.Group:
-    """Raise ValueError naming every array with missing chunks (zarr would read them as zeros,
-    and a model would train on them silently); return ``root``.
-
-    The arrays checked are those a policy learns from, whose chunks are never all zero in real
-    data (zarr 3 may skip writing an all-zero chunk, as it could for ``n_contacts``)."""
-    incomplete = []
-    for key in keys:
-        array = root[key]
-        missing = array.nchunks - array.nchunks_initialized
-        if missing:
-            incomplete.append(f"{key} lacks {missing} of its {array.nchunks} chunks")
-    if incomplete:
-        raise ValueError(f"{where} is incomplete: {'; '.join(incomplete)} (zarr would read them "
-                         "as zeros). Restore the files or download the store again")
-    return root
-
-
-def _check_zip(path: Path) -> None:
-    """A zip's own checksums (a CRC per member): cheap, and it catches flipped bits."""
-    try:
-        with zipfile.ZipFile(path) as archive:
-            bad = archive.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError) as error:
-        raise ValueError(f"{path} is not a zarr store: not a readable zip ({error}); download it, "
-                         f"or point at the {STORE_NAME} directory") from None
-    if bad is not None:
-        raise ValueError(f"{path} is damaged: its member {bad!r} fails its CRC check; download "
-                         "it again")
-
-
-def read_array(array: zarr.Array, where: str, selection=slice(None)) -> np.ndarray:
-    """``array[selection]`` as numpy, with a one-line error naming a chunk that cannot decode."""
-    try:
-        return np.asarray(array[selection])
-    except Exception as error:  # blosc/zstd errors on garbage bytes, truncated chunks, ...
-        raise ValueError(f"{where}: cannot read {array.name.lstrip('/')} ({type(error).__name__}: "
-                         f"{str(error).splitlines()[0] if str(error) else 'no details'}); "
-                         "the store is damaged, download it again") from None
-
-
-def open_pusht_zarr(path: str | os.PathLike) -> zarr.Group:
-    """Open a Push-T store read-only, from a directory store or a ``.zip`` (zarr 2 or 3 format),
-    and check that it is complete (every chunk present; for a zip, every member's CRC).
-
-    zarr 3 does not open a zip from its path alone, so a zip goes through ``zarr.storage.ZipStore``.
-    """
-    path = Path(path).expanduser()
-    if not path.exists():
-        raise FileNotFoundError(
-            f"no Push-T store at {path}; expected a directory {STORE_NAME}/ or a file {ZIP_NAME} "
-            f"(see get_data_path) holding:\n{LAYOUT_TEXT}"
-        )
-    if path.is_file():
-        _check_zip(path)
-    try:
-        if path.is_file():
-            store = zarr.storage.ZipStore(str(path), mode="r")
-            root = zarr.open_group(store, mode="r")
-        else:
-            root = zarr.open_group(str(path), mode="r")
-    except Exception as error:  # zipfile.BadZipFile, GroupNotFoundError, bad metadata, ...
-        raise ValueError(
-            f"{path} is not a zarr store ({type(error).__name__}: {error}); expected a zarr "
-            f"directory or zip holding:\n{LAYOUT_TEXT}"
-        ) from error
-    return check_layout(root, where=str(path))
-
+from dp_tutorial.horizons import Horizons
+from dp_tutorial.normalize import check_stats, get_data_stats, normalize_data
+from dp_tutorial.store import get_data_path, open_pusht_zarr, read_array
 
 # ---------------------------------------------------------------- windows over episodes
 
@@ -296,156 +70,18 @@ def create_sample_indices(
     return np.stack(rows, axis=1).astype(np.int64)  # (N, 4)
 
 
-def sample_sequence(
-    train_data: Mapping[str, np.ndarray],
-    sequence_length: int,
-    buffer_start_idx: int,
-    buffer_end_idx: int,
-    sample_start_idx: int,
-    sample_end_idx: int,
-) -> dict[str, np.ndarray]:
-    """One window of every array: real frames in the middle, edge frames repeated as padding.
-
-    ``train_data`` maps names to ``(frames, ...)`` arrays; returns ``(sequence_length, ...)`` each.
-    """
-    if buffer_end_idx - buffer_start_idx != sample_end_idx - sample_start_idx or not (
-        0 <= sample_start_idx < sample_end_idx <= sequence_length
-    ):
-        raise ValueError(
-            f"inconsistent window: buffer [{buffer_start_idx}, {buffer_end_idx}) into sample "
-            f"[{sample_start_idx}, {sample_end_idx}) of length {sequence_length}"
-        )
-    window = {}
-    for key, array in train_data.items():
-        real = array[buffer_start_idx:buffer_end_idx]
-        out = np.empty((sequence_length, *array.shape[1:]), dtype=array.dtype)
-        out[:sample_start_idx] = real[0]  # before the episode: its first frame
-        out[sample_start_idx:sample_end_idx] = real
-        out[sample_end_idx:] = real[-1]  # after the episode: its last frame
-        window[key] = out
-    return window
-
-
 def window_frame_indices(indices: np.ndarray, sequence_length: int) -> np.ndarray:
     """The frame each window position reads, padding included: ``(N, 4) -> (N, sequence_length)``.
 
-    ``data[window_frame_indices(...)]`` equals stacking ``sample_sequence`` over the rows, in one
-    numpy gather: the batched datasets below rely on it.
+    ``data[window_frame_indices(...)]`` is every window at once, in one numpy gather: the real
+    frames ``buffer_start:buffer_end`` at positions ``sample_start:sample_end``, the episode's
+    first frame repeated before them and its last after them (notebook 02 writes the same as a
+    loop over one window).
     """
     buffer_start, buffer_end, sample_start, _ = np.asarray(indices, dtype=np.int64).T
     position = np.arange(sequence_length)[None, :] - sample_start[:, None]  # (N, T)
     last = (buffer_end - buffer_start - 1)[:, None]
     return buffer_start[:, None] + np.clip(position, 0, last)  # (N, T)
-
-
-# ---------------------------------------------------------------- normalization
-
-
-MIN_MAX = ("min", "max")  # the keys of a statistics dict
-
-
-def _as_numpy(value, dtype) -> np.ndarray:
-    """A numpy array of ``value`` (array, list or tensor on any device)."""
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    return np.asarray(value, dtype=dtype)
-
-
-def get_data_stats(data: np.ndarray | torch.Tensor) -> dict[str, np.ndarray]:
-    """Per-dimension min and max of ``(..., D)`` data, as plain float32 arrays ``(D,)``."""
-    data = _as_numpy(data, None)
-    if data.ndim == 0 or data.size == 0:
-        raise ValueError(f"need a non-empty array (..., D) for statistics, got shape {data.shape}")
-    flat = data.reshape(-1, data.shape[-1])  # (frames, D)
-    return {"min": flat.min(axis=0).astype(np.float32), "max": flat.max(axis=0).astype(np.float32)}
-
-
-def _low_and_range(stats: Mapping, like: np.ndarray | torch.Tensor):
-    """Stats as ``(low, range)`` in the array type, dtype and device of ``like``.
-
-    A constant dimension (max == min == v) is taken as the range [v - 1, v + 1]: no division
-    by zero, it maps to 0, and any value maps back exactly.
-    """
-    if isinstance(like, torch.Tensor):
-        dtype = like.dtype if like.is_floating_point() else torch.float32
-        lo, hi = (torch.as_tensor(stats[k], dtype=dtype, device=like.device) for k in MIN_MAX)
-        where = torch.where
-    else:
-        dtype = like.dtype if np.issubdtype(like.dtype, np.floating) else np.float32
-        lo, hi = (_as_numpy(stats[k], dtype) for k in MIN_MAX)
-        where = np.where
-    constant = hi <= lo
-    return where(constant, lo - 1, lo), where(constant, 2, hi - lo)
-
-
-def normalize_data(x: np.ndarray | torch.Tensor, stats: Mapping) -> np.ndarray | torch.Tensor:
-    """Min-max to [-1, 1] per last dimension; numpy in, numpy out; tensor in, tensor out.
-
-    Written as ``(x - min) / (max - min)`` so that data inside [min, max] lands inside
-    [-1, 1] exactly, float rounding included.
-    """
-    if not isinstance(x, torch.Tensor):
-        x = np.asarray(x)
-    lo, span = _low_and_range(stats, x)
-    return (x - lo) / span * 2 - 1
-
-
-def unnormalize_data(x: np.ndarray | torch.Tensor, stats: Mapping) -> np.ndarray | torch.Tensor:
-    """Inverse of ``normalize_data``: [-1, 1] back to data units."""
-    if not isinstance(x, torch.Tensor):
-        x = np.asarray(x)
-    lo, span = _low_and_range(stats, x)
-    return (x + 1) / 2 * span + lo
-
-
-# ---------------------------------------------------------------- horizons and episode split
-
-
-@dataclass(frozen=True)
-class Horizons:
-    """The three horizons of Diffusion Policy (Sec. II-C) and the padding they imply."""
-
-    pred_horizon: int = 16  # T: actions predicted per inference; the paper's Push-T choice
-    obs_horizon: int = 2  # To: two frames show velocity; more helped little in the paper
-    action_horizon: int = 8  # Ta: executed before replanning; balances commitment and reaction
-
-    def __post_init__(self):
-        values = (self.pred_horizon, self.obs_horizon, self.action_horizon)
-        if not all(isinstance(v, int) and v >= 1 for v in values):
-            raise ValueError(f"horizons must be positive ints, got {self}")
-        if self.obs_horizon - 1 + self.action_horizon > self.pred_horizon:
-            raise ValueError(  # the executed chunk starts at the last observation, inside T
-                f"obs_horizon - 1 + action_horizon = "
-                f"{self.obs_horizon - 1 + self.action_horizon} exceeds pred_horizon = "
-                f"{self.pred_horizon} in {self}"
-            )
-
-    @property
-    def pad_before(self) -> int:
-        """The first window observes the episode's first frame (older ones repeat it)."""
-        return self.obs_horizon - 1
-
-    @property
-    def pad_after(self) -> int:
-        """Windows may run past the episode's end, where its last action repeats: hold still."""
-        return self.action_horizon - 1
-
-
-def horizon_timeline(horizons: Horizons = Horizons()) -> str:
-    """ASCII chart of one window: which steps are observed, predicted and executed."""
-    steps = range(-(horizons.obs_horizon - 1), horizons.pred_horizon - horizons.obs_horizon + 1)
-    executed = range(0, horizons.action_horizon)
-    rows = {
-        "time step": "".join(f"{t:>3d}" for t in steps),
-        f"observed  (To={horizons.obs_horizon})": "".join(
-            "  o" if t <= 0 else "   " for t in steps
-        ),
-        f"predicted (T={horizons.pred_horizon})": "  p" * len(steps),
-        f"executed  (Ta={horizons.action_horizon})": "".join(
-            "  a" if t in executed else "   " for t in steps
-        ),
-    }
-    return "\n".join(f"{name:17s}{cells}".rstrip() for name, cells in rows.items())
 
 
 def split_episodes(n_episodes: int, val_ratio: float = 0.0, seed: int = 0):
@@ -484,7 +120,7 @@ def read_frames_uint8(img: zarr.Array, frame_index: np.ndarray, where: str = "st
     breaks = np.flatnonzero((np.diff(frame_index) != 1) | (np.diff(chunk_of) != 0)) + 1
     for lo, hi in zip([0, *breaks], [*breaks, len(frame_index)], strict=True):
         run = slice(frame_index[lo], frame_index[hi - 1] + 1)
-        block = read_array(img, where, run)  # (run, H, W, 3) float32
+        block = read_array(img, where, run, finite=True)  # (run, H, W, 3) float32
         np.clip(np.rint(block, out=block), 0, 255, out=block)  # no wrap-around in the cast
         out[lo:hi] = block.transpose(0, 3, 1, 2)  # (run, 3, H, W)
     return out
@@ -536,6 +172,7 @@ class _PushTWindows(Dataset):
             store_path = get_data_path(path)
             root, self._where = open_pusht_zarr(store_path), str(store_path)
         all_ends = read_array(root["meta/episode_ends"], self._where).astype(np.int64)
+        self._n_store_episodes = len(all_ends)
         n_episodes = len(all_ends) if max_episodes is None else min(max_episodes, len(all_ends))
         train_ids, val_ids = split_episodes(n_episodes, val_ratio, seed)  # of the first n
         self.horizons = horizons
@@ -557,21 +194,23 @@ class _PushTWindows(Dataset):
         return root
 
     def _read(self, root: zarr.Group, key: str) -> np.ndarray:
-        """A (small) array of the store, restricted to this dataset's frames."""
-        return read_array(root[key], self._where)[self.frame_index]
+        """A (small) array of the store, checked finite, restricted to this dataset's frames."""
+        return read_array(root[key], self._where, finite=True)[self.frame_index]
 
     def _stats_or(self, stats, computed: dict) -> dict:
         """``stats`` as given (e.g. the train split's), else statistics of this split's data."""
         if stats is None:
             return {key: get_data_stats(value) for key, value in computed.items()}
-        missing = [k for k in computed if k not in stats or {"min", "max"} - set(stats[k])]
-        if missing:
-            raise ValueError(
-                f"stats lack {missing}: expected {{'min', 'max'}} for each of {list(computed)}"
-            )
-        return {
-            k: {m: _as_numpy(stats[k][m], np.float32) for m in ("min", "max")} for k in computed
-        }
+        return check_stats(stats, {key: value.shape[-1] for key, value in computed.items()})
+
+    def _fingerprint(self, state: np.ndarray, action: np.ndarray) -> None:
+        """What identifies this data: which episodes (of how many), their frames, and a digest
+        of their states and actions. A resumed run compares it with its checkpoint's."""
+        digest = hashlib.sha256()
+        for array in (self.episode_ids, self.episode_ends, state, action):
+            digest.update(np.ascontiguousarray(array).tobytes())
+        self.fingerprint = {"episodes": len(self.episode_ids), "of": self._n_store_episodes,
+                            "frames": len(self.frame_index), "sha256": digest.hexdigest()[:16]}
 
     def __len__(self) -> int:
         return len(self.windows)
@@ -628,6 +267,7 @@ class PushTStateDataset(_PushTWindows):
         else:
             obs = state
         action = self._read(root, "data/action")  # (F, 2)
+        self._fingerprint(state, action)
         self.stats = self._stats_or(stats, {"obs": obs, "action": action})
         self.obs = normalize_data(obs, self.stats["obs"]).astype(np.float32)
         self.action = normalize_data(action, self.stats["action"]).astype(np.float32)
@@ -671,8 +311,10 @@ class PushTImageDataset(_PushTWindows):
         self.image_dtype = image_dtype
         horizons = Horizons(pred_horizon, obs_horizon, action_horizon)
         root = self._setup(path, horizons, max_episodes, val_ratio, split, seed)
-        agent_pos = self._read(root, "data/state")[:, :2]  # (F, 2)
+        state = self._read(root, "data/state")  # (F, 5)
+        agent_pos = state[:, :2]  # (F, 2)
         action = self._read(root, "data/action")  # (F, 2)
+        self._fingerprint(state, action)
         self.stats = self._stats_or(stats, {"agent_pos": agent_pos, "action": action})
         self.agent_pos = normalize_data(agent_pos, self.stats["agent_pos"]).astype(np.float32)
         self.action = normalize_data(action, self.stats["action"]).astype(np.float32)
@@ -703,30 +345,32 @@ class PushTImageDataset(_PushTWindows):
 
 def make_dataloader(
     dataset: Dataset,
-    batch_size: int,
+    batch_size: int | None = None,
     shuffle: bool = True,
     num_workers: int = 0,
     pin_memory: bool = False,
     drop_last: bool = False,
     seed: int | None = None,
-    persistent_workers: bool | None = None,
+    batches: Sequence[Sequence[int]] | None = None,
 ) -> DataLoader:
-    """A DataLoader that fetches each batch with one ``__getitems__`` call.
+    """A DataLoader that fetches each batch with one ``__getitems__`` call; batches are dicts of
+    ``(B, ...)`` tensors.
 
-    Batches are dicts of ``(B, ...)`` tensors. ``seed`` fixes the shuffling order;
-    ``persistent_workers`` defaults to keeping workers alive between epochs when there are any.
+    Either ``batch_size`` (with ``shuffle``, ``drop_last`` and a ``seed`` that fixes the order)
+    or ``batches``, the exact list of index batches to serve (the training loop's). Workers, if
+    any, stay alive between epochs.
     """
-    if batch_size < 1:
+    if (batch_size is None) == (batches is None):
+        raise ValueError("pass batch_size or batches, not both and not neither")
+    if batches is not None:
+        order = dict(batch_sampler=batches)
+    elif batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    generator = None if seed is None else torch.Generator().manual_seed(seed)
-    return DataLoader(
-        dataset,
-        batch_size=batch_size,
-        shuffle=shuffle,
-        num_workers=num_workers,
-        collate_fn=collate_stacked,
-        pin_memory=pin_memory,
-        drop_last=drop_last,
-        generator=generator,
-        persistent_workers=num_workers > 0 if persistent_workers is None else persistent_workers,
-    )
+    else:
+        order = dict(batch_size=batch_size, shuffle=shuffle, drop_last=drop_last)
+    # A generator of our own (also seeding workers): without one the DataLoader draws its
+    # seeds from torch's global RNG and shifts every later random draw.
+    generator = torch.Generator().manual_seed(0 if seed is None else seed)
+    return DataLoader(dataset, num_workers=num_workers, collate_fn=collate_stacked,
+                      pin_memory=pin_memory, generator=generator,
+                      persistent_workers=num_workers > 0, **order)

@@ -7,52 +7,55 @@ The paper's protocol by default: 50 episodes from seed 100000 (legacy reset orde
 environments), at most 300 steps each; score = mean over episodes of the episode's best reward;
 success = coverage > 0.95 at some step. All unfinished environments share one `predict_action`
 call per decision, which is where batching pays: the network runs once for 50 environments.
+Rollouts record a trace per episode; one function then computes every metric from the traces.
 (For one environment in your own loop, use ``policy.reset()`` and ``policy.select_action``.)
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import shutil
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from dp_tutorial.env import DEMO_END_COVERAGE, MAX_EPISODE_STEPS, PushTEnv
 from dp_tutorial.files import CorruptFileError, atomic_write_json
-from dp_tutorial.policy import (
-    SAMPLERS,
-    DiffusionPolicy,
-    pick_device,
-    stack_observations,
-)
+from dp_tutorial.policy import SAMPLERS, SPACINGS, DiffusionPolicy, pick_device, stack_observations
+from dp_tutorial.runs import FolderInUse, RunFolder, library_versions, progress_bar
+from dp_tutorial.threads import use_idle_cores
 from dp_tutorial.video import write_gif, write_mp4
 
 PAPER_START_SEED = 100_000  # the paper's 50 test seeds are 100000 .. 100049
+SELECTION_START_SEED = 10_000  # seeds for choices made by rollouts: never the test range
 MAX_SEED = 2**32 - 1  # what the environment's start-state RNG accepts
+EVAL_FILES = ("metrics.json", "episode_*.mp4", "episode_*.gif")  # metrics.json first: the marker
 
 
 @dataclass
 class EvalConfig:
-    """One evaluation. Defaults are the paper's Push-T protocol."""
+    """One evaluation. Defaults are the paper's Push-T protocol; the sampling settings default
+    to the policy's own."""
 
     episodes: int = 50  # paper
     start_seed: int = PAPER_START_SEED  # paper's test seeds
     max_steps: int = MAX_EPISODE_STEPS  # paper's episode limit (30 s at 10 Hz)
-    num_inference_steps: int | None = None  # None: the policy's own default
-    sampler: str | None = None  # "ddim", "ddpm" or "euler" (flow); None: the policy's own
-    action_horizon: int | None = None  # actions executed per chunk; None: the policy's own
+    num_inference_steps: int | None = None
+    sampler: str | None = None  # "ddim", "ddpm" or "euler" (flow)
+    timestep_spacing: str | None = None  # DDIM's: "leading", "trailing" or "linspace"
+    ddim_eta: float | None = None
+    init_noise_scale: float | None = None
+    action_horizon: int | None = None  # actions executed per chunk
     legacy: bool = True  # the paper's test envs set block position before angle
     videos: int = 1  # record the first K episodes
-    batched: bool = True  # False: one environment at a time (the baseline batching beats)
     seed: int = 0  # diffusion noise seed: a rerun gives the same rollouts
 
     def __post_init__(self):
@@ -67,12 +70,83 @@ class EvalConfig:
                              f"one of the {self.episodes} episodes' seeds")
         if self.seed < 0:
             raise ValueError(f"seed={self.seed}; expected >= 0")
-        if self.action_horizon is not None and self.action_horizon < 1:
-            raise ValueError(f"action_horizon={self.action_horizon}; expected >= 1")
+
+    def sampling(self) -> dict:
+        """The settings ``predict_action`` takes, where given."""
+        keys = ("num_inference_steps", "sampler", "timestep_spacing", "ddim_eta",
+                "init_noise_scale")
+        return {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
 
 
 # -----------------------------------------------------------------------------------------------
-# Smoothness of the executed actions.
+# Rollouts -> traces.
+
+
+@dataclass
+class Trace:
+    """What one episode did: per control step its action, coverage and reward; per plan the
+    step it started at and its planned actions beyond the executed ones."""
+
+    seed: int
+    actions: list = field(default_factory=list)  # (2,) each
+    coverage: list = field(default_factory=list)
+    rewards: list = field(default_factory=list)
+    plan_starts: list = field(default_factory=list)  # control step of each new plan
+    plan_rest: list = field(default_factory=list)  # (m, 2): planned beyond the executed
+    success: bool = False
+
+
+def rollout(policy: DiffusionPolicy, seeds: list[int], cfg: EvalConfig, record: set[int],
+            generator: torch.Generator, on_steps=None) -> tuple[list[Trace], dict]:
+    """Roll out one environment per seed together; return their traces and recorded frames.
+    ``on_steps(n)`` is told of every ``n`` control steps done (or given up by an episode that
+    ended early), for a progress bar over ``len(seeds) * max_steps``."""
+    pcfg = dataclasses.replace(policy.config, action_horizon=cfg.action_horizon
+                               or policy.config.action_horizon)  # checks the horizons
+    executed = pcfg.horizons.executed
+    envs = [PushTEnv(obs_type=pcfg.obs_type, legacy=cfg.legacy) for _ in seeds]
+    traces, histories, frames = [Trace(seed) for seed in seeds], [], {}
+    for env, seed in zip(envs, seeds, strict=True):
+        obs, _ = env.reset(seed=seed)
+        histories.append(deque([obs] * pcfg.obs_horizon, maxlen=pcfg.obs_horizon))
+        if seed in record:
+            frames[seed] = [env.render()]
+    active = list(range(len(seeds)))
+    while active:
+        obs_batch = stack_observations([stack_observations(list(histories[i])) for i in active])
+        plan = policy.predict_action(obs_batch, generator=generator, **cfg.sampling())
+        plan = plan["action_pred"].cpu().numpy()  # (B_active, T, 2)
+        still_active = []
+        for row, i in enumerate(active):
+            env, trace = envs[i], traces[i]
+            trace.plan_starts.append(len(trace.actions))
+            trace.plan_rest.append(plan[row, executed.stop :])
+            finished = False
+            for action in plan[row, executed]:
+                obs, reward, terminated, truncated, info = env.step(action)
+                histories[i].append(obs)
+                trace.actions.append(action)
+                trace.coverage.append(info["coverage"])
+                trace.rewards.append(float(reward))
+                trace.success |= bool(terminated)
+                if trace.seed in frames:
+                    frames[trace.seed].append(env.render())
+                finished = terminated or truncated or len(trace.actions) >= cfg.max_steps
+                if finished:
+                    break
+            if on_steps:
+                steps = len(trace.actions) - trace.plan_starts[-1]
+                on_steps(steps + (cfg.max_steps - len(trace.actions) if finished else 0))
+            if not finished:
+                still_active.append(i)
+        active = still_active
+    for env in envs:
+        env.close()
+    return traces, frames
+
+
+# -----------------------------------------------------------------------------------------------
+# Traces -> metrics.
 
 
 def action_jitter(actions: np.ndarray) -> float | None:
@@ -85,18 +159,43 @@ def action_jitter(actions: np.ndarray) -> float | None:
     return float(np.linalg.norm(second, axis=1).mean())
 
 
-def chunk_jumps(executed: list[np.ndarray], planned: list[np.ndarray]) -> list[float]:
-    """At each chunk boundary, the distance (pixels) between the new chunk's first action and
-    the action the previous chunk had planned for that step.
-
-    ``executed[i]``: the actions chunk i executed ``(n_i, 2)``; ``planned[i]``: its planned
-    continuation, the predicted actions after the executed ones ``(m_i, 2)``.
-    """
+def chunk_jumps(trace: Trace) -> list[float]:
+    """At each new plan, the distance (pixels) between its first action and the action the
+    previous plan had planned for that step."""
     jumps = []
-    for previous_plan, chunk in zip(planned[:-1], executed[1:], strict=True):
-        if len(previous_plan) and len(chunk):
-            jumps.append(float(np.linalg.norm(chunk[0] - previous_plan[0])))
+    for start, previous_rest in zip(trace.plan_starts[1:], trace.plan_rest[:-1], strict=True):
+        if len(previous_rest) and start < len(trace.actions):
+            jumps.append(float(np.linalg.norm(trace.actions[start] - previous_rest[0])))
     return jumps
+
+
+def episode_metrics(trace: Trace) -> dict:
+    """One episode's numbers: best reward, success, steps, the first step at the demonstrations'
+    final coverage (None if never; success needs the last 5% beyond it, which the data never
+    shows), jitter and the mean jump at a new plan."""
+    reached = [k + 1 for k, c in enumerate(trace.coverage) if c >= DEMO_END_COVERAGE]
+    jumps = chunk_jumps(trace)
+    return {"seed": trace.seed, "max_reward": max(trace.rewards, default=0.0),
+            "success": trace.success, "steps": len(trace.actions),
+            "steps_to_demo_coverage": reached[0] if reached else None,
+            "jitter": action_jitter(np.array(trace.actions).reshape(-1, 2)),
+            "chunk_jump": float(np.mean(jumps)) if jumps else None}
+
+
+def metrics_from_traces(traces: list[Trace]) -> dict:
+    """Every metric of an evaluation, from its traces alone."""
+    episodes = [episode_metrics(t) for t in traces]
+
+    def mean_of(key: str) -> float | None:
+        values = [e[key] for e in episodes if e[key] is not None]
+        return float(np.mean(values)) if values else None
+
+    return {"mean_max_reward": mean_of("max_reward"),
+            "success_rate": float(np.mean([e["success"] for e in episodes])),
+            "demo_coverage_rate": float(np.mean([e["steps_to_demo_coverage"] is not None
+                                                 for e in episodes])),
+            "jitter": mean_of("jitter"), "chunk_jump": mean_of("chunk_jump"),
+            "episodes": episodes}
 
 
 # -----------------------------------------------------------------------------------------------
@@ -121,185 +220,134 @@ def compare_success(rate: float, other: float, episodes: int, other_episodes: in
 
 
 # -----------------------------------------------------------------------------------------------
-# Rollouts.
+# The evaluation and its files.
 
 
-def stack_history(histories: list[deque]):
-    """Per-env deques of the last To observations -> the policy's batched input (B, To, ...)."""
-    return stack_observations([stack_observations(list(h)) for h in histories])  # per key
+class EvaluationInterrupted(KeyboardInterrupt):
+    """Ctrl-C during an evaluation; the message says exactly what was written."""
 
 
-def run_episodes(policy: DiffusionPolicy, seeds: list[int], cfg: EvalConfig,
-                 record: set[int], generator: torch.Generator,
-                 on_episode_done=None) -> tuple[list, dict]:
-    """Roll out one environment per seed together; return per-episode results and videos."""
-    pcfg = policy.config
-    start = pcfg.obs_horizon - 1  # the executed chunk starts at the current step
-    n_execute = cfg.action_horizon or pcfg.action_horizon
-    envs = [PushTEnv(obs_type=pcfg.obs_type, legacy=cfg.legacy) for _ in seeds]
-    histories, frames = [], {}
-    for env, seed in zip(envs, seeds, strict=True):
-        obs, _ = env.reset(seed=seed)
-        histories.append(deque([obs] * pcfg.obs_horizon, maxlen=pcfg.obs_horizon))
-        if seed in record:
-            frames[seed] = [env.render()]
-    # steps_to_demo_coverage: the first step at the demonstrations' final coverage (0.90), None if
-    # never; success needs the last 5% beyond it, which the data never shows.
-    results = [{"seed": s, "max_reward": 0.0, "success": False, "steps": 0,
-                "steps_to_demo_coverage": None} for s in seeds]
-    executed = [[] for _ in seeds]  # per env: the actions each chunk executed
-    planned = [[] for _ in seeds]  # per env: each chunk's plan beyond its executed actions
-    active = list(range(len(seeds)))
-    while active:
-        obs_batch = stack_history([histories[i] for i in active])
-        plan = policy.predict_action(obs_batch, num_inference_steps=cfg.num_inference_steps,
-                                     sampler=cfg.sampler, generator=generator)["action_pred"]
-        plan = plan.cpu().numpy()  # (B_active, T, 2)
-        still_active = []
-        for row, i in enumerate(active):
-            env, result, done = envs[i], results[i], []
-            for action in plan[row, start : start + n_execute]:
-                obs, reward, terminated, truncated, info = env.step(action)
-                done.append(action)
-                histories[i].append(obs)
-                result["steps"] += 1
-                reached = info["coverage"] >= DEMO_END_COVERAGE
-                if reached and result["steps_to_demo_coverage"] is None:
-                    result["steps_to_demo_coverage"] = result["steps"]
-                result["max_reward"] = max(result["max_reward"], float(reward))
-                result["success"] |= bool(terminated)
-                if result["seed"] in frames:
-                    frames[result["seed"]].append(env.render())
-                finished = terminated or truncated or result["steps"] >= cfg.max_steps
-                if finished:
-                    break
-            executed[i].append(np.array(done).reshape(-1, 2))
-            planned[i].append(plan[row, start + n_execute :])
-            if not finished:
-                still_active.append(i)
-            elif on_episode_done:
-                on_episode_done(1)
-        active = still_active
-    for env, result, chunks, plans in zip(envs, results, executed, planned, strict=True):
-        env.close()
-        jumps = chunk_jumps(chunks, plans)
-        result["jitter"] = action_jitter(np.concatenate(chunks))
-        result["chunk_jump"] = float(np.mean(jumps)) if jumps else None
-    return results, frames
-
-
-def _mean_of(results: list[dict], key: str) -> float | None:
-    values = [r[key] for r in results if r[key] is not None]
-    return float(np.mean(values)) if values else None
+def quick_success(policy: DiffusionPolicy, episodes: int = 20, **settings) -> dict:
+    """Success and score over ``episodes`` rollouts on seeds outside the test range, nothing
+    written: for choices made while training (``train --eval-every``)."""
+    cfg = EvalConfig(episodes=episodes, start_seed=SELECTION_START_SEED, videos=0, **settings)
+    generator = torch.Generator(device=policy.device).manual_seed(cfg.seed)
+    was_training = policy.training
+    traces, _ = rollout(policy.eval(), [cfg.start_seed + k for k in range(episodes)], cfg,
+                        set(), generator)
+    policy.train(was_training)
+    metrics = metrics_from_traces(traces)
+    return {"success_rate": metrics["success_rate"], "mean_max_reward": metrics["mean_max_reward"]}
 
 
 def evaluate(policy: DiffusionPolicy, cfg: EvalConfig | None = None, out: str | None = None,
-             progress: bool = True, overwrite: bool = False) -> dict:
-    """Run the protocol; write ``metrics.json`` and videos to ``out`` when given."""
+             progress: bool = True, overwrite: bool = False, record: dict | None = None) -> dict:
+    """Run the protocol; write ``metrics.json`` (and videos of the first ``cfg.videos``
+    episodes) to ``out`` when given. ``record``: more to note in the metrics (the CLI notes the
+    checkpoint and whether it ran int8)."""
     cfg = cfg or EvalConfig()
     # Every check before the first episode: a bad setting must not cost the rollouts.
-    sampler = policy.make_sampler(cfg.num_inference_steps, cfg.sampler)
-    pcfg = policy.config
-    if cfg.action_horizon and pcfg.obs_horizon - 1 + cfg.action_horizon > pcfg.pred_horizon:
-        raise ValueError(f"action_horizon={cfg.action_horizon}: the policy predicts "
-                         f"{pcfg.pred_horizon} actions from the current step's index "
-                         f"{pcfg.obs_horizon - 1}, so at most "
-                         f"{pcfg.pred_horizon - pcfg.obs_horizon + 1} can be executed")
-    if out is not None:
-        prepare_eval_dir(Path(out), overwrite)
-    policy.eval()
-    seeds = [cfg.start_seed + k for k in range(cfg.episodes)]
-    record = set(seeds[: cfg.videos])
-    generator = torch.Generator(device=policy.device).manual_seed(cfg.seed)
-    groups = [seeds] if cfg.batched else [[s] for s in seeds]
-    results, frames = [], {}
-    started = time.perf_counter()
-    with tqdm(total=len(seeds), desc="episodes", disable=not progress) as bar:
-        for group in groups:
-            group_results, group_frames = run_episodes(policy, group, cfg, record, generator,
-                                                       on_episode_done=bar.update)
-            results += group_results
-            frames.update(group_frames)
-    seconds = time.perf_counter() - started
-    metrics = {
-        "mean_max_reward": float(np.mean([r["max_reward"] for r in results])),
-        "success_rate": float(np.mean([r["success"] for r in results])),
-        "demo_coverage_rate": float(np.mean([r["steps_to_demo_coverage"] is not None
-                                             for r in results])),
-        "jitter": _mean_of(results, "jitter"),
-        "chunk_jump": _mean_of(results, "chunk_jump"),
-        "episodes": results,
-        "num_inference_steps": len(sampler.timesteps),
-        "sampler": cfg.sampler or pcfg.sampler,
-        "action_horizon": cfg.action_horizon or pcfg.action_horizon,
-        "int8": bool(getattr(policy, "is_int8", False)),
-        "seconds": seconds,
-        "config": dataclasses.asdict(cfg),
-    }
-    if out is not None:
-        out = Path(out)
-        for old in out.glob("episode_*.*"):  # an evaluation replaced (--overwrite): its videos
-            old.unlink()
-        atomic_write_json(out / "metrics.json", metrics)
-        for seed, episode_frames in frames.items():
-            write_mp4(episode_frames, out / f"episode_{seed}.mp4", fps=10)
-            write_gif(episode_frames[::2], out / f"episode_{seed}.gif", fps=5)
+    sampler = policy.make_sampler(cfg.num_inference_steps, cfg.sampler, cfg.timestep_spacing)
+    dataclasses.replace(policy.config, action_horizon=cfg.action_horizon  # checks the horizons
+                        or policy.config.action_horizon, **{k: v for k, v in cfg.sampling().items()
+                                                           if k != "num_inference_steps"})
+    folder = (RunFolder(out, EVAL_FILES, "overwrite" if overwrite else "new", kind="evaluation")
+              if out is not None else contextlib.nullcontext())
+    with folder:
+        if out is not None and shutil.disk_usage(folder.path).free < 10 * 2**20:
+            raise OSError(f"only {shutil.disk_usage(folder.path).free / 2**20:.1f} MiB free at "
+                          f"{folder.path}; the evaluation's files need more")
+        policy.eval()
+        seeds = [cfg.start_seed + k for k in range(cfg.episodes)]
+        generator = torch.Generator(device=policy.device).manual_seed(cfg.seed)
+        started = time.perf_counter()
+        try:
+            with progress_bar(total=cfg.episodes * cfg.max_steps, unit="step",
+                              desc=f"{cfg.episodes} episodes", disable=not progress) as bar:
+                traces, frames = rollout(policy, seeds, cfg, set(seeds[: cfg.videos]), generator,
+                                         on_steps=bar.update)
+        except KeyboardInterrupt:
+            raise EvaluationInterrupted("interrupted during the rollouts: nothing was written"
+                                        ) from None
+        pcfg = policy.config
+        metrics = {**metrics_from_traces(traces), **(record or {}),
+                   "num_inference_steps": len(sampler.timesteps),
+                   "sampler": cfg.sampler or pcfg.sampler,
+                   "timestep_spacing": cfg.timestep_spacing or pcfg.timestep_spacing,
+                   "action_horizon": cfg.action_horizon or pcfg.action_horizon,
+                   "seconds": time.perf_counter() - started, "config": dataclasses.asdict(cfg),
+                   "threads": torch.get_num_threads(), "versions": library_versions()}
+        if out is not None:
+            write_outputs(folder, metrics, frames)
     return metrics
 
 
-def prepare_eval_dir(out: Path, overwrite: bool) -> None:
-    """Refuse an existing evaluation (or a file) at ``out`` unless ``overwrite``; the old files
-    stay until the new ones are written."""
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"--out {out} is a file, not a folder")
-    existing = sorted(p.name for p in out.glob("metrics.json")) + \
-        sorted(p.name for p in out.glob("episode_*.*")) if out.is_dir() else []
-    if existing and not overwrite:
-        raise FileExistsError(f"{out} already holds an evaluation ({', '.join(existing[:3])}"
-                              f"{', ...' if len(existing) > 3 else ''}); pass --overwrite to "
-                              "replace it or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    free = shutil.disk_usage(out).free
-    if free < 10 * 2**20:
-        raise OSError(f"only {free / 2**20:.1f} MiB free at {out}; the evaluation's files "
-                      "need more")
+def write_outputs(folder: RunFolder, metrics: dict, frames: dict) -> None:
+    """metrics.json, then each recorded episode's mp4 and GIF, each atomically; an old
+    evaluation's videos (``--overwrite``) go first. On Ctrl-C, say what was written."""
+    written = []
+    try:
+        for old in folder.path.glob("episode_*.*"):
+            old.unlink()
+        atomic_write_json(folder.path / "metrics.json", metrics)
+        written.append("metrics.json")
+        for seed, episode_frames in frames.items():
+            write_mp4(episode_frames, folder.path / f"episode_{seed}.mp4", fps=10)
+            written.append(f"episode_{seed}.mp4")
+            write_gif(episode_frames[::2], folder.path / f"episode_{seed}.gif", fps=5)
+            written.append(f"episode_{seed}.gif")
+    except KeyboardInterrupt:
+        wanted = 1 + 2 * len(frames)
+        raise EvaluationInterrupted(
+            f"interrupted while writing: {folder.path} holds "
+            f"{', '.join(written) if written else 'nothing new'}; "
+            f"{wanted - len(written)} of the {wanted} files were not written") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m dp_tutorial.evaluate",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="Evaluate a Diffusion Policy checkpoint on Push-T (the paper's protocol). The "
+                    "sampling flags default to the policy's own settings.")
+    add = parser.add_argument
+    samplers = sorted({s for choices in SAMPLERS.values() for s in choices})
+    add("--ckpt", required=True, help="checkpoint written by dp_tutorial.train (last.pt)")
+    add("--out", required=True, help="folder for metrics.json and the videos")
+    add("--episodes", type=int, default=50, help="episodes, one per seed")
+    add("--start-seed", type=int, default=PAPER_START_SEED,
+        help="the first episode's seed (the paper's test seeds start here)")
+    add("--max-steps", type=int, default=MAX_EPISODE_STEPS, help="control steps per episode")
+    add("--sampler", choices=samplers,
+        help="ddim/ddpm for epsilon and sample policies, euler for flow")
+    add("--num-inference-steps", type=int, help="denoising steps per plan")
+    add("--timestep-spacing", choices=SPACINGS, help="which steps DDIM takes")
+    add("--ddim-eta", type=float, help="DDIM's added noise, 0 (deterministic) to 1 (as DDPM)")
+    add("--init-noise-scale", type=float, help="standard deviation of the first sample")
+    add("--action-horizon", type=int, help="actions executed per plan")
+    add("--videos", type=int, default=1, help="record the first K episodes (mp4 and GIF)")
+    add("--seed", type=int, default=0, help="diffusion noise seed")
+    add("--raw", action="store_true", help="use the raw instead of the EMA weights")
+    add("--int8", action="store_true",
+        help="run the UNet with int8 weights (CPU only; faster at small batches)")
+    add("--device", help="cuda, cuda:N, mps or cpu (default: the best available)")
+    add("--threads", type=int, help="CPU threads (default: the cores idle at the start)")
+    add("--overwrite", action="store_true", help="replace an existing evaluation in --out")
+    add("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m dp_tutorial.evaluate",
-        description="Evaluate a Diffusion Policy checkpoint on Push-T (the paper's protocol).",
-    )
-    samplers = sorted({s for choices in SAMPLERS.values() for s in choices})
-    parser.add_argument("--ckpt", required=True, help="checkpoint written by dp_tutorial.train")
-    parser.add_argument("--out", required=True, help="folder for metrics.json and videos")
-    parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--start-seed", type=int, default=PAPER_START_SEED)
-    parser.add_argument("--max-steps", type=int, default=MAX_EPISODE_STEPS)
-    parser.add_argument("--num-inference-steps", type=int, help="default: the policy's own")
-    parser.add_argument("--sampler", choices=samplers,
-                        help="default: the policy's own (ddim/ddpm for epsilon and sample "
-                             "policies, euler for flow)")
-    parser.add_argument("--action-horizon", type=int,
-                        help="actions executed per chunk (default: the policy's own)")
-    parser.add_argument("--videos", type=int, default=1, help="record the first K episodes")
-    parser.add_argument("--sequential", action="store_true",
-                        help="one environment at a time (to measure what batching buys)")
-    parser.add_argument("--seed", type=int, default=0, help="diffusion noise seed")
-    parser.add_argument("--raw", action="store_true", help="use raw instead of EMA weights")
-    parser.add_argument("--int8", action="store_true",
-                        help="run the UNet with int8 weights (CPU only; faster at small batches)")
-    parser.add_argument("--device", help="cuda, cuda:N, mps or cpu (default: the best available)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing evaluation in --out")
-    parser.add_argument("--no-progress", action="store_true")
-    args = parser.parse_args(argv)
+    args = build_parser().parse_args(argv)
     try:
         cfg = EvalConfig(episodes=args.episodes, start_seed=args.start_seed,
                          max_steps=args.max_steps, num_inference_steps=args.num_inference_steps,
-                         sampler=args.sampler, action_horizon=args.action_horizon,
-                         videos=args.videos, batched=not args.sequential, seed=args.seed)
+                         sampler=args.sampler, timestep_spacing=args.timestep_spacing,
+                         ddim_eta=args.ddim_eta, init_noise_scale=args.init_noise_scale,
+                         action_horizon=args.action_horizon, videos=args.videos, seed=args.seed)
         device = pick_device(args.device)
+        if device.type == "cpu":
+            use_idle_cores(args.threads)
         policy = DiffusionPolicy.load(args.ckpt, use_ema=not args.raw).to(device)
         if args.int8:
             from dp_tutorial.cpu_speed import to_int8  # opt-in: CPU latency only
@@ -309,18 +357,24 @@ def main(argv: list[str] | None = None) -> int:
             except RuntimeError as err:  # this torch lacks the int8 kernels
                 raise ValueError(f"--int8: {err}; run without --int8") from None
         metrics = evaluate(policy, cfg, out=args.out, progress=not args.no_progress,
-                           overwrite=args.overwrite)
-    except (OSError, ValueError, CorruptFileError) as err:
+                           overwrite=args.overwrite,
+                           record={"checkpoint": str(Path(args.ckpt).resolve()), "int8": args.int8,
+                                   "weights": "raw" if args.raw else "ema"})
+    except (OSError, ValueError, CorruptFileError, FolderInUse) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except EvaluationInterrupted as stop:
+        print(f"\n{stop}", file=sys.stderr)
+        return 130
     except KeyboardInterrupt:
-        print("\ninterrupted: no new results written", file=sys.stderr)
+        print("\ninterrupted before the rollouts: nothing was written", file=sys.stderr)
         return 130
     print(f"mean max reward {metrics['mean_max_reward']:.3f}, success "
           f"{metrics['success_rate']:.0%} (the demonstrations' final {DEMO_END_COVERAGE:.2f} "
           f"coverage: {metrics['demo_coverage_rate']:.0%}) over {cfg.episodes} episodes "
-          f"({metrics['sampler']}-{metrics['num_inference_steps']}, {metrics['seconds']:.0f} s); "
-          f"wrote {Path(args.out) / 'metrics.json'}")
+          f"({metrics['sampler']}-{metrics['num_inference_steps']}, {metrics['seconds']:.0f} s)"
+          f"\nwrote {Path(args.out) / 'metrics.json'}"
+          + (f" and {2 * cfg.videos} videos" if cfg.videos else ""))
     return 0
 
 

@@ -1,60 +1,79 @@
-"""Files that must not be lost or misread: atomic writes and safe checkpoint reading.
+"""Files that must not be lost or misread: atomic writes, marked temporary files and safe
+checkpoint reading (a leaf: imports only torch and the standard library).
 
-A training run or an evaluation writes files that matter (checkpoints, logs, metrics); a crash,
-a Ctrl-C or a full disk must never leave a half-written one where a good one stood. Every write
-here goes to a temporary file beside its target, is flushed to disk, and only then renamed over
-the target (a rename within one folder is atomic). Files get the permissions of a normal
-``open()`` (0666 less the umask), not the 0600 of a temporary file. Reading a checkpoint uses
-``torch.load(weights_only=True)``, which never runs code from the file, and turns every way a
-file can be broken into one line that names the file and the problem.
+A training run or an evaluation writes files that matter (checkpoints, logs, metrics, videos);
+a crash, a Ctrl-C or a full disk must never leave a half-written one where a good one stood.
+Every write here goes to a temporary file beside its target, is flushed to disk, and only then
+renamed over the target (a rename within one folder is atomic). A temporary file's name carries
+this project's mark and its target's name (``.last.pt.<random>.dp-tmp.pt``), so a later run
+removes only the leftovers of its own files, never a file of yours. Results get the permissions
+of a normal ``open()`` (0666 less the umask), not the 0600 of a temporary file.
 
-Imports only torch and the standard library, so the file can be copied alone.
+Reading a checkpoint uses ``torch.load(weights_only=True)``, which never runs code from the
+file, and turns every way a file can be broken into one line naming the file and the problem.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fnmatch
 import json
 import os
-import tempfile
+import re
+import secrets
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
 import torch
 
-TEMP_SUFFIX = ".tmp"
+TEMP_MARK = ".dp-tmp"
+_TEMP_NAME = re.compile(r"^\.(?P<target>.+)\.[0-9a-f]{12}" + re.escape(TEMP_MARK) + r"(\.[^.]*)?$")
 
 
-def _read_umask() -> int:
-    mask = os.umask(0)  # the only portable way to read it is to set it
-    os.umask(mask)
-    return mask
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux tells it; elsewhere by setting
+    and restoring it (the only portable way)."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1], 8) for line in f if line.startswith("Umask:"))
+    except (OSError, StopIteration, ValueError):
+        mask = os.umask(0)
+        os.umask(mask)
+        return mask
 
 
-_UMASK = _read_umask()  # once, at import: setting it per write would race with other threads
+def temp_path_for(path: str | os.PathLike) -> Path:
+    """A fresh temporary name beside ``path`` that carries the mark and the target's name, and
+    keeps its extension (writers such as FFmpeg pick the format from it)."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.{secrets.token_hex(6)}{TEMP_MARK}{path.suffix}")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` for a writer to fill; when the block ends without
+    an error the file is synced and renamed over ``path``. On any failure (an exception,
+    Ctrl-C, a full disk) the temporary file is removed and an existing ``path`` is untouched."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path_for(path)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:  # the writer may have closed it without syncing
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # a temp file's 0600 is not the result's
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)  # after a failure; a no-op after the rename
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> Path:
-    """Call ``write(f)`` on a temporary binary file beside ``path``, then move it into place.
-
-    On any failure (an exception, Ctrl-C, a full disk) the temporary file is removed and an
-    existing ``path`` is left as it was.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp's 0600 is for the temp file, not the result
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Call ``write(f)`` on a temporary binary file beside ``path``, then move it into place."""
+    with atomic_path(path) as tmp, open(tmp, "xb") as f:
+        write(f)
+    return Path(path)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
@@ -70,18 +89,20 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     return atomic_write(path, lambda f: torch.save(obj, f))
 
 
-def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
-    """Delete the temporary files that a killed writer left in ``folder``; return them.
-
-    Call it only where no other process is writing (e.g. when a run starts or resumes).
-    """
-    folder = Path(folder)
-    if not folder.is_dir():
-        return []
-    stale = [p for p in folder.glob(f".*{TEMP_SUFFIX}") if p.is_file()]
-    for p in stale:
-        p.unlink(missing_ok=True)
-    return stale
+def remove_own_temps(folder: str | os.PathLike, targets: Iterable[str]) -> list[Path]:
+    """Delete the temporary files that a killed writer left in ``folder`` for the files named
+    by ``targets`` (names or glob patterns such as ``episode_*.mp4``); return them. Anything
+    else, a ``.notes.tmp`` of yours included, stays. Call it only while no other process
+    writes there (the run folder's lock sees to that)."""
+    folder, patterns = Path(folder), list(targets)
+    removed = []
+    for path in folder.glob(f".*{TEMP_MARK}*") if folder.is_dir() else []:
+        match = _TEMP_NAME.match(path.name)
+        if match and path.is_file() and any(fnmatch.fnmatchcase(match["target"], pattern)
+                                            for pattern in patterns):
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
 
 
 class CorruptFileError(ValueError):

@@ -2,10 +2,12 @@
 together (Chi et al., 2023, Sec. III: the policy of III-A, its visual encoder III-B, the noise
 schedule III-C and DDIM inference III-D).
 
-Reading order: ``PolicyConfig`` (every size and why), the helpers that turn raw observations
-into a condition vector, then ``DiffusionPolicy`` with its jobs: ``compute_loss`` for
-training, ``predict_action`` for acting on a batch of observation histories,
-``reset``/``select_action`` for acting in one environment, and ``save``/``load``.
+Reading order: ``PolicyConfig`` (every size and why), the builders of the three parts the
+policy receives, the checks of raw observations, then ``DiffusionPolicy`` with its jobs:
+``compute_loss`` for training, ``predict_action`` for acting on a batch of observation
+histories, ``reset``/``select_action`` for acting in one environment, and saving and loading
+(``save``/``load`` for training checkpoints, ``save_pretrained``/``from_pretrained`` for the
+Hugging Face Hub's format).
 
 Three training objectives share one network and one loop (``objective``):
 - ``"epsilon"`` (the paper): predict the noise ``eps`` in ``x_k = sqrt(abar_k) x_0 +
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import os
 from collections import deque
 from dataclasses import dataclass
@@ -34,8 +37,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler, FlowMatchEulerDiscreteScheduler
 
-from dp_tutorial.dataset import normalize_data, unnormalize_data
-from dp_tutorial.files import atomic_torch_save, safe_torch_load
+from dp_tutorial.files import atomic_path, atomic_torch_save, safe_torch_load
+from dp_tutorial.horizons import Horizons
+from dp_tutorial.normalize import check_stats, normalize_data, unnormalize_data
 from dp_tutorial.transformer import TransformerForDiffusion
 from dp_tutorial.unet import ConditionalUnet1D
 from dp_tutorial.vision import ImageEncoder
@@ -46,7 +50,8 @@ NETWORKS = ("unet", "transformer")
 # Each objective and the samplers that fit it; the first is its default.
 SAMPLERS = {"epsilon": ("ddim", "ddpm"), "sample": ("ddim", "ddpm"), "flow": ("euler",)}
 OBJECTIVES = tuple(SAMPLERS)
-CHECKPOINT_FORMAT = 1
+SPACINGS = ("leading", "trailing", "linspace")  # diffusers' ways to pick DDIM's K steps
+CHECKPOINT_FORMAT = 2  # of save(); read_checkpoint refuses any other
 
 
 @dataclass
@@ -62,8 +67,13 @@ class PolicyConfig:
     objective: str = "epsilon"  # "epsilon" (paper), "sample" (predict x_0) or "flow"
     past_action_loss: bool = True  # the reference code's loss covers the To-1 past actions too
     num_train_timesteps: int = 100  # DDPM steps in training (paper: 100)
+    # Acting (may differ from training; evaluate can override each).
     num_inference_steps: int = 10  # DDIM/Euler steps when acting: 10x fewer calls than DDPM
     sampler: str | None = None  # None: the objective's default ("ddim"; "euler" for flow)
+    timestep_spacing: str = "leading"  # DDIM's steps: diffusers' default; "trailing" starts at
+    # k = 99 (pure noise), "leading" at k = 90 for 10 steps
+    ddim_eta: float = 0.0  # DDIM's added noise: 0 deterministic (the paper), 1 as DDPM's
+    init_noise_scale: float = 1.0  # the first sample's standard deviation (1: pure noise)
     # The UNet (network="unet").
     down_dims: tuple[int, ...] = (256, 512, 1024)  # the paper's UNet widths (80M parameters)
     diffusion_step_embed_dim: int = 256  # sinusoidal timestep embedding width (paper)
@@ -75,13 +85,14 @@ class PolicyConfig:
     n_emb: int = 256
     p_drop_attn: float = 0.01
     p_drop_emb: float = 0.0
+    causal_attn: bool = True  # official: actions see only earlier actions and frames
+    memory_norm: bool = False  # official: no LayerNorm on the condition tokens
     # Image policies only.
     vision_backbone: str = "resnet18"  # the paper's trunk
     vision_pool: str = "avg"  # "avg" matches the Colab weights; "spatial_softmax" the paper
     num_keypoints: int = 32  # spatial-softmax keypoints (paper's robomimic default)
     crop_shape: tuple[int, int] | None = None  # e.g. (84, 84): random crop in train, centre in eval
     image_shape: tuple[int, int, int] = (3, 96, 96)  # (C, H, W) of env and dataset frames
-    image_scale: float = 1.0  # images reach the encoder as [0, 1] * image_scale
 
     def __post_init__(self):
         self.down_dims = tuple(int(d) for d in self.down_dims)
@@ -89,27 +100,19 @@ class PolicyConfig:
         if self.crop_shape is not None:
             self.crop_shape = tuple(int(s) for s in self.crop_shape)
         for name, choices in (("obs_type", OBS_TYPES), ("network", NETWORKS),
-                              ("objective", OBJECTIVES)):
+                              ("objective", OBJECTIVES), ("timestep_spacing", SPACINGS),
+                              ("vision_pool", ("avg", "spatial_softmax"))):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name}={getattr(self, name)!r}; expected one of {choices}")
         self.sampler = self.sampler or SAMPLERS[self.objective][0]
         check_sampler(self.sampler, self.objective)
-        if min(self.obs_horizon, self.action_horizon, self.pred_horizon) < 1:
-            raise ValueError(
-                f"horizons must be >= 1, got obs_horizon={self.obs_horizon}, "
-                f"action_horizon={self.action_horizon}, pred_horizon={self.pred_horizon}"
-            )
-        if self.obs_horizon - 1 + self.action_horizon > self.pred_horizon:
-            raise ValueError(
-                f"the executed chunk [obs_horizon-1, obs_horizon-1+action_horizon) = "
-                f"[{self.obs_horizon - 1}, {self.obs_horizon - 1 + self.action_horizon}) must fit "
-                f"in pred_horizon={self.pred_horizon}"
-            )
+        self.horizons  # noqa: B018 - checks the three horizons
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
-            raise ValueError(
-                f"num_inference_steps={self.num_inference_steps} must be in "
-                f"[1, num_train_timesteps={self.num_train_timesteps}]"
-            )
+            raise ValueError(f"num_inference_steps={self.num_inference_steps} must be in "
+                             f"[1, num_train_timesteps={self.num_train_timesteps}]")
+        if not (0.0 <= self.ddim_eta <= 1.0 and self.init_noise_scale > 0):
+            raise ValueError(f"ddim_eta={self.ddim_eta} (expected 0..1), init_noise_scale="
+                             f"{self.init_noise_scale} (expected > 0)")
         if self.network == "transformer" and (self.n_emb < 1 or self.n_head < 1
                                                 or self.n_emb % self.n_head):
             raise ValueError(f"transformer width n_emb={self.n_emb} must be a positive multiple "
@@ -119,20 +122,28 @@ class PolicyConfig:
             raise ValueError(f"pred_horizon={self.pred_horizon} must be divisible by "
                              f"2**{halvings}={2**halvings} for a UNet with down_dims="
                              f"{self.down_dims} (each level but the last halves the sequence)")
-        if self.vision_pool not in ("avg", "spatial_softmax"):
-            raise ValueError(f"vision_pool={self.vision_pool!r}; expected 'avg' or "
-                             "'spatial_softmax'")
-        if not self.image_scale > 0:
-            raise ValueError(f"image_scale={self.image_scale}; expected > 0")
 
     @property
-    def obs_feature_dim(self) -> int:
-        """Width of one frame's features (image features are found by the encoder's dry run)."""
-        return LOW_DIM_SIZES.get(self.obs_type, -1)
+    def horizons(self) -> Horizons:
+        return Horizons(self.pred_horizon, self.obs_horizon, self.action_horizon)
 
     def to_dict(self) -> dict[str, Any]:
         fields = dataclasses.asdict(self)
         return {k: list(v) if isinstance(v, tuple) else v for k, v in fields.items()}
+
+    @classmethod
+    def from_dict(cls, values: dict, where: str = "config") -> PolicyConfig:
+        """A config from saved values, with one-line errors naming the bad field."""
+        if not isinstance(values, dict):
+            raise ValueError(f"{where}: expected a dict of policy settings, got "
+                             f"{type(values).__name__}")
+        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"{where}: unknown policy settings {unknown}")
+        try:
+            return cls(**values)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{where}: {error}") from None
 
 
 def check_sampler(sampler: str, objective: str) -> None:
@@ -164,17 +175,68 @@ def pick_device(requested: str | None = None) -> torch.device:
 
 
 # -----------------------------------------------------------------------------------------------
-# Observations: raw env/dataset arrays -> checked tensors.
+# The three parts a policy receives, built from a config.
 
 
-def _as_tensor(x, device: torch.device, keep_uint8: bool = False) -> torch.Tensor:
-    """Any array as a float32 tensor on ``device`` (uint8 frames kept as such if asked)."""
+def build_obs_encoder(config: PolicyConfig) -> tuple[nn.Module | None, int]:
+    """The encoder of one frame and the width of its features: a ResNet for images (plus the
+    agent's 2 coordinates), none for low-dim observations (their numbers are the features)."""
+    if config.obs_type != "image":
+        return None, LOW_DIM_SIZES[config.obs_type]
+    encoder = ImageEncoder(name=config.vision_backbone, pool=config.vision_pool,
+                           num_keypoints=config.num_keypoints, crop_shape=config.crop_shape,
+                           input_shape=config.image_shape)
+    return encoder, encoder.out_dim + 2  # image features + agent (x, y)
+
+
+def build_noise_net(config: PolicyConfig, feature_dim: int) -> nn.Module:
+    """The network that denoises ``(B, T, action_dim)`` given the step and ``(B, To * D)``."""
+    if config.network == "transformer":
+        return TransformerForDiffusion(
+            input_dim=config.action_dim, output_dim=config.action_dim,
+            horizon=config.pred_horizon, n_obs_steps=config.obs_horizon, cond_dim=feature_dim,
+            n_layer=config.n_layer, n_head=config.n_head, n_emb=config.n_emb,
+            p_drop_emb=config.p_drop_emb, p_drop_attn=config.p_drop_attn,
+            causal_attn=config.causal_attn, memory_norm=config.memory_norm,
+        )
+    return ConditionalUnet1D(
+        input_dim=config.action_dim, global_cond_dim=config.obs_horizon * feature_dim,
+        diffusion_step_embed_dim=config.diffusion_step_embed_dim, down_dims=config.down_dims,
+        kernel_size=config.kernel_size, n_groups=config.n_groups,
+    )
+
+
+def build_noise_scheduler(config: PolicyConfig):
+    """The training noise schedule: flow's straight path, or DDPM's cosine schedule (the paper's
+    ``squaredcos_cap_v2``; ``clip_sample`` bounds each ``x_0`` estimate to [-1, 1])."""
+    if config.objective == "flow":
+        return FlowMatchEulerDiscreteScheduler(num_train_timesteps=config.num_train_timesteps)
+    return DDPMScheduler(num_train_timesteps=config.num_train_timesteps,
+                         beta_schedule="squaredcos_cap_v2", clip_sample=True,
+                         prediction_type=config.objective)
+
+
+# -----------------------------------------------------------------------------------------------
+# Raw observations: checked where they enter.
+
+
+def _as_tensor(name: str, x, device: torch.device, keep_uint8: bool = False) -> torch.Tensor:
+    """Any array as a finite float32 tensor on ``device`` (uint8 frames kept as such if asked)."""
     if isinstance(x, np.ndarray):
         x = torch.from_numpy(np.ascontiguousarray(x))
     if not isinstance(x, torch.Tensor):
-        x = torch.as_tensor(np.asarray(x))
-    dtype = torch.uint8 if keep_uint8 and x.dtype == torch.uint8 else torch.float32
-    return x.to(device=device, dtype=dtype)
+        try:
+            x = torch.as_tensor(np.asarray(x, dtype=np.float64))
+        except (TypeError, ValueError):
+            raise ValueError(f"observation {name!r} is not an array of numbers: {x!r}") from None
+    if keep_uint8 and x.dtype == torch.uint8:
+        return x.to(device)
+    if not (x.is_floating_point() or x.dtype in (torch.int32, torch.int64, torch.uint8)):
+        raise ValueError(f"observation {name!r} has dtype {x.dtype}; expected numbers")
+    x = x.to(device=device, dtype=torch.float32)
+    if not torch.isfinite(x).all():
+        raise ValueError(f"observation {name!r} holds NaN or infinite values")
+    return x
 
 
 def _check_shape(name: str, x: torch.Tensor, expected: tuple[int, ...]) -> None:
@@ -200,30 +262,6 @@ def as_batch(history, copies: int = 1):
     return np.repeat(np.asarray(history)[None], copies, axis=0)
 
 
-def _stats_to_arrays(stats: dict) -> dict[str, dict[str, np.ndarray]]:
-    """Accept stats as arrays, lists or tensors; keep them as plain float32 numpy arrays."""
-    return {
-        key: {k: torch.as_tensor(v).cpu().numpy().astype(np.float32) for k, v in pair.items()}
-        for key, pair in stats.items()
-    }
-
-
-def build_noise_net(config: PolicyConfig, feature_dim: int) -> nn.Module:
-    """The network that denoises ``(B, T, action_dim)`` given the step and ``(B, To * D)``."""
-    if config.network == "transformer":
-        return TransformerForDiffusion(
-            input_dim=config.action_dim, output_dim=config.action_dim,
-            horizon=config.pred_horizon, n_obs_steps=config.obs_horizon, cond_dim=feature_dim,
-            n_layer=config.n_layer, n_head=config.n_head, n_emb=config.n_emb,
-            p_drop_emb=config.p_drop_emb, p_drop_attn=config.p_drop_attn,
-        )
-    return ConditionalUnet1D(
-        input_dim=config.action_dim, global_cond_dim=config.obs_horizon * feature_dim,
-        diffusion_step_embed_dim=config.diffusion_step_embed_dim, down_dims=config.down_dims,
-        kernel_size=config.kernel_size, n_groups=config.n_groups,
-    )
-
-
 # -----------------------------------------------------------------------------------------------
 # The policy.
 
@@ -232,40 +270,27 @@ class DiffusionPolicy(nn.Module):
     """Observation encoder + noise network + noise schedule, with its normalization stats.
 
     ``stats`` holds the dataset's min/max per key: ``{"obs"|"agent_pos": .., "action": ..}``, each
-    ``{"min": (D,), "max": (D,)}``.
+    ``{"min": (D,), "max": (D,)}``. The three parts are built from ``config`` unless given:
+    ``noise_net`` maps ``(B, T, A), step, (B, To * D) -> (B, T, A)`` (the UNet, the transformer,
+    or a faster copy of either), ``obs_encoder`` maps frames ``(N, 3, H, W) -> (N, F)`` (image
+    policies), ``noise_scheduler`` is the diffusers scheduler of training.
     """
 
-    def __init__(self, config: PolicyConfig, stats: dict):
+    def __init__(self, config: PolicyConfig, stats: dict, noise_net: nn.Module | None = None,
+                 obs_encoder: nn.Module | None = None, noise_scheduler=None):
         super().__init__()
         self.config = config
-        self.stats = _stats_to_arrays(stats)
-        needed = ("agent_pos", "action") if config.obs_type == "image" else ("obs", "action")
-        missing = [k for k in needed if k not in self.stats]
-        if missing:
-            raise ValueError(
-                f"stats for obs_type={config.obs_type!r} lack {missing}; got {sorted(self.stats)}"
-            )
-        if config.obs_type == "image":
-            self.obs_encoder = ImageEncoder(
-                name=config.vision_backbone, pool=config.vision_pool,
-                num_keypoints=config.num_keypoints, crop_shape=config.crop_shape,
-                input_shape=config.image_shape,
-            )
-            feature_dim = self.obs_encoder.out_dim + 2  # image features + agent (x, y)
-        else:
-            self.obs_encoder = None
-            feature_dim = config.obs_feature_dim
-        self.noise_pred_net = build_noise_net(config, feature_dim)
-        if config.objective == "flow":
-            self.noise_scheduler = FlowMatchEulerDiscreteScheduler(
-                num_train_timesteps=config.num_train_timesteps)
-        else:
-            # squaredcos_cap_v2 keeps more signal at high noise than a linear schedule (Nichol &
-            # Dhariwal); clip_sample bounds each x0 estimate to the normalized range [-1, 1].
-            self.noise_scheduler = DDPMScheduler(
-                num_train_timesteps=config.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
-                clip_sample=True, prediction_type=config.objective,
-            )
+        widths = ({"agent_pos": 2} if config.obs_type == "image"
+                  else {"obs": LOW_DIM_SIZES[config.obs_type]})
+        self.stats = check_stats(stats, {**widths, "action": config.action_dim})
+        if obs_encoder is None:
+            obs_encoder, feature_dim = build_obs_encoder(config)
+        elif noise_net is None:
+            feature_dim = obs_encoder.out_dim + 2  # image features + agent (x, y)
+        self.obs_encoder = obs_encoder
+        self.noise_pred_net = noise_net if noise_net is not None else \
+            build_noise_net(config, feature_dim)
+        self.noise_scheduler = noise_scheduler or build_noise_scheduler(config)
         self.reset()
 
     @property
@@ -275,25 +300,28 @@ class DiffusionPolicy(nn.Module):
     # --- observations -> condition ------------------------------------------------------------
 
     def normalize_obs(self, obs) -> dict[str, torch.Tensor]:
-        """Raw observations ``(B, To, ...)`` in env units -> normalized, shape-checked inputs.
+        """Raw observations ``(B, To, ...)`` in env units -> normalized inputs; refuses missing
+        keys, wrong shapes and non-finite values, naming them.
 
         Images are float in [0, 1] (as the env renders them) or uint8 in 0..255 (as stored)."""
         cfg, device = self.config, self.device
         if not isinstance(obs, dict):
             obs = {"obs": obs}
+        needed = ("image", "agent_pos") if cfg.obs_type == "image" else ("obs",)
+        missing = [k for k in needed if k not in obs]
+        if missing:
+            raise ValueError(f"{cfg.obs_type} observations need keys {list(needed)}; got "
+                             f"{sorted(obs)}")
         if cfg.obs_type == "image":
-            missing = [k for k in ("image", "agent_pos") if k not in obs]
-            if missing:
-                raise ValueError(f"image observations need keys {missing}; got {sorted(obs)}")
-            image = _as_tensor(obs["image"], device, keep_uint8=True)  # 0..255 frames too
-            agent_pos = _as_tensor(obs["agent_pos"], device)
+            image = _as_tensor("image", obs["image"], device, keep_uint8=True)  # 0..255 too
+            agent_pos = _as_tensor("agent_pos", obs["agent_pos"], device)
             _check_shape("image", image, (-1, cfg.obs_horizon, *cfg.image_shape))
             _check_shape("agent_pos", agent_pos, (-1, cfg.obs_horizon, 2))
+            if len(image) != len(agent_pos):
+                raise ValueError(f"{len(image)} image histories but {len(agent_pos)} agent_pos")
             return {"image": image, "agent_pos": normalize_data(agent_pos, self.stats["agent_pos"])}
-        if "obs" not in obs:
-            raise ValueError(f"{cfg.obs_type} observations need key 'obs'; got {sorted(obs)}")
-        low_dim = _as_tensor(obs["obs"], device)
-        _check_shape("obs", low_dim, (-1, cfg.obs_horizon, cfg.obs_feature_dim))
+        low_dim = _as_tensor("obs", obs["obs"], device)
+        _check_shape("obs", low_dim, (-1, cfg.obs_horizon, LOW_DIM_SIZES[cfg.obs_type]))
         return {"obs": normalize_data(low_dim, self.stats["obs"])}
 
     def encode_obs(self, nobs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -304,7 +332,7 @@ class DiffusionPolicy(nn.Module):
         if image.dtype == torch.uint8:  # frames as stored (0..255): to [0, 1] on this device
             image = image.to(torch.float32).div_(255.0)
         batch, horizon = image.shape[:2]
-        features = self.obs_encoder(image.flatten(0, 1) * self.config.image_scale)  # (B*To, F)
+        features = self.obs_encoder(image.flatten(0, 1))  # (B*To, 3, H, W) -> (B*To, F)
         features = features.reshape(batch, horizon, -1)  # (B, To, F)
         features = torch.cat([features, nobs["agent_pos"]], dim=-1)  # (B, To, F+2)
         return features.flatten(start_dim=1)  # (B, To*(F+2))
@@ -361,13 +389,18 @@ class DiffusionPolicy(nn.Module):
 
     # --- acting -------------------------------------------------------------------------------
 
-    def make_sampler(self, num_inference_steps: int | None = None, sampler: str | None = None):
+    def make_sampler(self, num_inference_steps: int | None = None, sampler: str | None = None,
+                     timestep_spacing: str | None = None):
         """A diffusers scheduler set to its number of steps: ``num_inference_steps``; by default
         the config's, or every training step when DDPM is asked for instead of the config's
-        sampler (DDPM is meant to take them all)."""
+        sampler (DDPM is meant to take them all). DDIM picks its steps by ``timestep_spacing``
+        (default: the config's)."""
         cfg = self.config
         sampler = sampler or cfg.sampler
         check_sampler(sampler, cfg.objective)
+        spacing = timestep_spacing or cfg.timestep_spacing
+        if spacing not in SPACINGS:
+            raise ValueError(f"timestep_spacing={spacing!r}; expected one of {SPACINGS}")
         if num_inference_steps is not None:
             steps = num_inference_steps
         elif sampler == "ddpm" and cfg.sampler != "ddpm":
@@ -381,9 +414,8 @@ class DiffusionPolicy(nn.Module):
         if sampler == "ddpm":
             scheduler = DDPMScheduler.from_config(self.noise_scheduler.config)
         elif sampler == "ddim":  # same betas; set_alpha_to_one: the last step returns x_0
-            # diffusers' default "leading" spacing: 10 steps visit k = 90, 80, ..., 0.
             scheduler = DDIMScheduler.from_config(self.noise_scheduler.config,
-                                                  set_alpha_to_one=True)
+                                                  set_alpha_to_one=True, timestep_spacing=spacing)
         else:  # Euler on s = 1, ..., 1/N (diffusers' grid: N - 1 equal steps, then a small last)
             scheduler = FlowMatchEulerDiscreteScheduler.from_config(self.noise_scheduler.config)
         scheduler.set_timesteps(steps)
@@ -397,33 +429,42 @@ class DiffusionPolicy(nn.Module):
         sampler: str | None = None,
         generator: torch.Generator | None = None,
         return_trajectory: bool = False,
+        timestep_spacing: str | None = None,
+        ddim_eta: float | None = None,
+        init_noise_scale: float | None = None,
     ) -> dict[str, torch.Tensor]:
         """Denoise an action sequence for each observation history.
 
         obs: raw env observations stacked over the last ``To`` steps: ``(B, To, 5|20)`` (or
         ``{"obs": ...}``) for low-dim policies; ``{"image": (B, To, 3, 96, 96) in [0, 1],
-        "agent_pos": (B, To, 2)}`` for image policies.
-        Returns ``action_pred (B, T, 2)`` and the executed chunk ``action (B, Ta, 2)``, both in
-        env units; with ``return_trajectory`` also ``trajectory (K+1, B, T, 2)``, each denoising
-        step's (unnormalized) sample, for plotting.
+        "agent_pos": (B, To, 2)}`` for image policies. The sampling settings default to the
+        config's. Returns ``action_pred (B, T, 2)`` and the executed chunk ``action (B, Ta, 2)``,
+        both in env units; with ``return_trajectory`` also ``trajectory (K+1, B, T, 2)``, each
+        denoising step's (unnormalized) sample, for plotting.
         """
         cfg = self.config
+        eta = cfg.ddim_eta if ddim_eta is None else ddim_eta
+        scale = cfg.init_noise_scale if init_noise_scale is None else init_noise_scale
+        if not (0.0 <= eta <= 1.0 and scale > 0):
+            raise ValueError(f"ddim_eta={eta} (expected 0..1), init_noise_scale={scale} "
+                             "(expected > 0)")
+        scheduler = self.make_sampler(num_inference_steps, sampler, timestep_spacing)
         global_cond = self.encode_obs(self.normalize_obs(obs))  # once per chunk: (B, To * D)
-        scheduler = self.make_sampler(num_inference_steps, sampler)
         shape = (global_cond.shape[0], cfg.pred_horizon, cfg.action_dim)
-        sample = torch.randn(shape, device=self.device, generator=generator)  # pure noise
+        sample = torch.randn(shape, device=self.device, generator=generator) * scale
+        step_options = {"eta": eta} if isinstance(scheduler, DDIMScheduler) else {}
         trajectory = [sample]
         for t in scheduler.timesteps:
             model_output = self.noise_pred_net(sample, t, global_cond=global_cond)
-            sample = scheduler.step(model_output, t, sample, generator=generator).prev_sample
+            sample = scheduler.step(model_output, t, sample, generator=generator,
+                                    **step_options).prev_sample
             trajectory.append(sample)
         if cfg.objective == "flow":  # DDPM/DDIM clip every x_0 estimate; Euler needs it at the end
             sample = sample.clamp(-1.0, 1.0)
             trajectory[-1] = sample
         action_pred = unnormalize_data(sample, self.stats["action"])  # (B, T, 2) in pixels
-        start = cfg.obs_horizon - 1  # the current step: the window starts To-1 steps in the past
         out = {"action_pred": action_pred,
-               "action": action_pred[:, start : start + cfg.action_horizon]}  # (B, Ta, 2)
+               "action": action_pred[:, cfg.horizons.executed]}  # (B, Ta, 2)
         if return_trajectory:
             out["trajectory"] = unnormalize_data(torch.stack(trajectory), self.stats["action"])
         return out
@@ -438,10 +479,12 @@ class DiffusionPolicy(nn.Module):
         """One raw env observation in, one action ``(2,)`` out: for any gymnasium-style loop.
 
         Keeps the last ``obs_horizon`` observations (the first one repeated at an episode's
-        start) and the rest of the executed chunk; plans a new chunk when that runs out.
-        ``sampling``: ``num_inference_steps`` and ``sampler``, as in :meth:`predict_action`.
+        start) and the rest of the executed chunk; plans a new chunk when that runs out. A
+        refused observation (wrong keys, shape or a non-finite value) leaves the history as it
+        was. ``sampling``: the sampling settings of :meth:`predict_action`.
         """
         obs = copy.deepcopy(obs)  # an env may reuse its observation buffers
+        self.normalize_obs(as_batch(stack_observations([obs] * self.config.obs_horizon)))
         if not self._obs_history:
             self._obs_history.extend([obs] * self.config.obs_horizon)
         else:
@@ -453,13 +496,12 @@ class DiffusionPolicy(nn.Module):
             self._action_queue.extend(chunk.cpu().numpy())  # Ta actions of (2,)
         return self._action_queue.popleft()
 
-    # --- checkpoints --------------------------------------------------------------------------
+    # --- training checkpoints -----------------------------------------------------------------
 
     def save(self, path: str | os.PathLike, ema_model: nn.Module | None = None, **extra) -> Path:
         """Write one checkpoint atomically: weights (raw, and EMA if given), stats, config and
-        whatever training state ``extra`` holds (optimizer, lr_scheduler, ema, epoch, step, rng).
-        Only tensors and plain Python values go in, so ``torch.load(weights_only=True)`` reads it.
-        """
+        whatever training state ``extra`` holds. Only tensors and plain Python values go in, so
+        ``torch.load(weights_only=True)`` reads it."""
         payload = {
             "format": CHECKPOINT_FORMAT,
             "config": self.config.to_dict(),
@@ -481,34 +523,102 @@ class DiffusionPolicy(nn.Module):
         checkpoint = read_checkpoint(path, map_location)
         if expected is not None:
             check_compatible(checkpoint, expected)
-        policy = cls(PolicyConfig(**checkpoint["config"]), checkpoint["stats"])
+        policy = cls(PolicyConfig.from_dict(checkpoint["config"], str(path)), checkpoint["stats"])
         weights = checkpoint.get("ema_model") if use_ema else None
-        policy.load_state_dict(weights or checkpoint["model"])
+        load_weights(policy, weights or checkpoint["model"], path)
+        return policy.eval()
+
+    # --- the Hugging Face Hub's format --------------------------------------------------------
+
+    def save_pretrained(self, folder: str | os.PathLike) -> Path:
+        """Write ``config.json`` (the config and the stats) and ``model.safetensors`` (these
+        weights) into ``folder``, the layout the Hub and LeRobot use; each file atomically.
+        Push it with ``huggingface_hub.upload_folder(repo_id=..., folder_path=folder)``."""
+        from safetensors.torch import save_file
+
+        folder = Path(folder)
+        meta = {"dp_tutorial_format": CHECKPOINT_FORMAT, "config": self.config.to_dict(),
+                "stats": {k: {n: v.tolist() for n, v in s.items()} for k, s in self.stats.items()}}
+        weights = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+        with atomic_path(folder / "model.safetensors") as tmp:
+            save_file(weights, str(tmp))
+        with atomic_path(folder / "config.json") as tmp:
+            tmp.write_text(json.dumps(meta, indent=2) + "\n")
+        return folder
+
+    @classmethod
+    def from_pretrained(cls, name_or_folder: str | os.PathLike, revision: str | None = None,
+                        map_location="cpu") -> DiffusionPolicy:
+        """A policy from :meth:`save_pretrained`'s folder, or from a Hub repository id (fetched
+        with ``huggingface_hub``, which diffusers installs), in eval mode."""
+        from safetensors.torch import load_file
+
+        folder = Path(name_or_folder)
+        if not folder.is_dir():
+            from huggingface_hub import snapshot_download
+
+            try:
+                folder = Path(snapshot_download(str(name_or_folder), revision=revision,
+                                                allow_patterns=["config.json", "*.safetensors"]))
+            except Exception as error:  # offline, no such repository, ...
+                raise FileNotFoundError(f"{name_or_folder!r} is neither a folder nor a reachable "
+                                        f"Hub repository ({type(error).__name__})") from None
+        try:
+            meta = json.loads((folder / "config.json").read_text())
+            weights = load_file(str(folder / "model.safetensors"), device=str(map_location))
+        except (OSError, ValueError) as error:
+            raise ValueError(f"{folder} is not a saved policy (config.json and model.safetensors):"
+                             f" {str(error).splitlines()[0]}") from None
+        if not isinstance(meta, dict) or meta.get("dp_tutorial_format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{folder / 'config.json'} is not of this version's format "
+                             f"({CHECKPOINT_FORMAT})")
+        policy = cls(PolicyConfig.from_dict(meta["config"], str(folder)), meta["stats"])
+        load_weights(policy, weights, folder)
         return policy.eval()
 
 
+def load_weights(policy: nn.Module, weights: dict, source) -> None:
+    """``load_state_dict(strict=True)``, with a one-line error naming ``source`` and the first
+    mismatch between its weights and the policy its settings build."""
+    try:
+        policy.load_state_dict(weights)
+    except RuntimeError as error:
+        detail = next((line.strip() for line in str(error).splitlines()[1:] if line.strip()),
+                      str(error))
+        raise ValueError(f"{source}: its weights do not fit its settings "
+                         f"({detail[:200]})") from None
+
+
 def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
-    """Load a checkpoint safely (no code runs) and check it is one of ours."""
+    """Load a checkpoint safely (no code runs) and check it is one of ours, of this format."""
     checkpoint = safe_torch_load(path, map_location)
     if not isinstance(checkpoint, dict) or not {"config", "model", "stats"} <= set(checkpoint):
         raise ValueError(
             f"{path} is not a dp_tutorial checkpoint (expected keys 'config', 'model', 'stats'); "
             "for the Colab's published weights use dp_tutorial.colab.load_colab_policy()"
         )
+    if checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is a checkpoint of format {checkpoint.get('format')!r}; this "
+                         f"version reads format {CHECKPOINT_FORMAT}: retrain, or use the version "
+                         "that wrote it")
+    config = PolicyConfig.from_dict(checkpoint["config"], str(path))
+    widths = ({"agent_pos": 2} if config.obs_type == "image"
+              else {"obs": LOW_DIM_SIZES[config.obs_type]})
     try:
-        PolicyConfig(**checkpoint["config"])
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{path} holds an unusable policy config: {error}") from None
+        check_stats(checkpoint["stats"], {**widths, "action": config.action_dim})
+    except ValueError as error:
+        raise ValueError(f"{path}: its statistics do not fit its settings ({error})") from None
     return checkpoint
 
 
-INFERENCE_ONLY = ("sampler", "num_inference_steps")  # may differ: chosen when acting
+INFERENCE_ONLY = ("sampler", "num_inference_steps", "timestep_spacing", "ddim_eta",
+                  "init_noise_scale")  # may differ: chosen when acting
 
 
 def check_compatible(checkpoint: dict, config: PolicyConfig) -> None:
     """Raise naming every field where a checkpoint's config differs from ``config`` (observation
-    type, network, objective, horizons, sizes); the sampler and its steps may differ."""
-    saved = PolicyConfig(**checkpoint["config"]).to_dict()  # fields it predates: their defaults
+    type, network, objective, horizons, sizes); the sampling settings may differ."""
+    saved = PolicyConfig(**checkpoint["config"]).to_dict()
     diffs = [f"{k}: checkpoint {saved[k]!r} vs requested {v!r}"
              for k, v in config.to_dict().items() if saved[k] != v and k not in INFERENCE_ONLY]
     if diffs:

@@ -1,64 +1,38 @@
 """The time-series diffusion transformer of Diffusion Policy (Chi et al., 2023, Sec. III-A, DP-T):
-a noise-prediction network that can stand in for the 1-D conditional UNet.
+a noise-prediction network that can stand in for the 1-D conditional UNet (a leaf: torch and
+the ``embeddings`` leaf).
 
 Reading guide. Read bottom-up, one screen per piece, as in nanoGPT:
 
-1. ``SinusoidalStepEmbedding``: the diffusion step ``k`` as a vector (the first condition token).
-2. ``causal_self_attention_mask`` and ``condition_attention_mask``: who may look at whom.
-3. ``mlp_condition_encoder`` / ``transformer_condition_encoder``: refine the condition tokens.
-4. ``transformer_decoder``: the trunk; action tokens attend to each other and to the conditions.
-5. ``TransformerForDiffusion``: embeds the tokens, runs the pieces, and maps back to actions.
+1. ``causal_self_attention_mask`` and ``condition_attention_mask``: who may look at whom.
+2. ``mlp_condition_encoder`` / ``transformer_condition_encoder``: refine the condition tokens.
+3. ``transformer_decoder``: the trunk; action tokens attend to each other and to the conditions.
+4. ``TransformerForDiffusion``: embeds the tokens, runs the pieces, and maps back to actions.
 
-The idea: the noisy action sequence becomes ``T`` tokens (one per step). The diffusion step and
-the ``To`` observation frames become ``1 + To`` condition tokens. A GPT-like decoder, causal over
-the actions, cross-attends to the condition tokens and predicts the noise of every action step.
-Attention has no temporal-convolution bias toward low frequencies, which the paper blames for
-the UNet's trouble with sharp action changes; in exchange it finds DP-T more sensitive to
-hyperparameters.
+The idea: the noisy action sequence becomes ``T`` tokens (one per step). The diffusion step (its
+sinusoidal code, ``embeddings.SinusoidalPosEmb``) and the ``To`` observation frames become
+``1 + To`` condition tokens. A GPT-like decoder, causal over the actions, cross-attends to the
+condition tokens and predicts the noise of every action step. Attention has no
+temporal-convolution bias toward low frequencies, which the paper blames for the UNet's trouble
+with sharp action changes; in exchange it finds DP-T more sensitive to hyperparameters.
 
 Attribute names (``input_emb``, ``pos_emb``, ``cond_obs_emb``, ``cond_pos_emb``, ``encoder``,
-``decoder``, ``ln_f``, ``head``, buffers ``mask`` and ``memory_mask``) follow the official code,
-so its model state dicts should load here once its empty ``_dummy_variable`` is dropped (not
-tried on a released checkpoint).
-
-Supported: only ``time_as_cond=True`` with ``obs_as_cond=True`` (the configuration the paper uses
-for Push-T); the other options raise a ``ValueError`` naming the option.
-Only torch and the standard library are imported: copy this file alone if you like.
+``decoder``, ``ln_f``, ``head``, buffers ``mask`` and ``memory_mask``) follow the official code
+(MIT-licensed, by the Diffusion Policy authors), so its model state dicts should load here once
+its empty ``_dummy_variable`` is dropped (not tried on a released checkpoint). The step and the
+observations always enter as condition tokens, the configuration the paper uses for Push-T.
 
 Shapes: ``B`` batch, ``T`` action steps (``horizon``), ``To`` observation steps (``n_obs_steps``),
-``S = 1 + To`` condition tokens, ``E`` the token width (``n_emb``).
+``S = 1 + To`` condition tokens, ``E`` the token width (``n_emb``). Shapes are checked where data
+enters the policy, not on every denoising step.
 """
 
 from __future__ import annotations
 
-import math
-import numbers
-
 import torch
 from torch import nn
 
-
-class SinusoidalStepEmbedding(nn.Module):
-    """The diffusion step ``k`` as ``dim`` numbers: ``sin(k f_i)`` then ``cos(k f_i)``.
-
-    The ``dim / 2`` frequencies ``f_i`` fall geometrically from 1 to 1/10000, so nearby steps get
-    nearby codes and distant steps distinguishable ones. ``k`` may be fractional: a flow-matching
-    objective passes continuous times, and the code is smooth in ``k``. No parameters.
-    """
-
-    def __init__(self, dim: int):
-        super().__init__()
-        if dim < 4 or dim % 2:
-            raise ValueError(f"dim={dim} must be even and >= 4 (half sine, half cosine)")
-        self.dim = dim
-
-    def forward(self, k: torch.Tensor) -> torch.Tensor:
-        """``k (B,)`` steps, integer or real -> ``(B, dim)`` float32 embedding."""
-        half = self.dim // 2
-        exponents = torch.arange(half, device=k.device, dtype=torch.float32) / (half - 1)
-        freqs = torch.exp(-math.log(10000.0) * exponents)  # (half,), from 1 down to 1e-4
-        angles = k.float()[:, None] * freqs[None, :]  # (B,) -> (B, half)
-        return torch.cat([angles.sin(), angles.cos()], dim=-1)  # (B, half) -> (B, dim)
+from dp_tutorial.embeddings import SinusoidalPosEmb, steps_per_sample
 
 
 def causal_self_attention_mask(horizon: int) -> torch.Tensor:
@@ -150,7 +124,9 @@ class TransformerForDiffusion(nn.Module):
     back into one token per frame. Defaults are the official Push-T low-dimensional settings.
 
     ``causal_attn=False`` drops both masks (every action sees every action and condition token).
-    ``time_as_cond=False`` and ``obs_as_cond=False`` are not supported and raise ``ValueError``.
+    ``memory_norm=True`` adds a LayerNorm on the condition tokens before the decoder reads them
+    (the official model has none: its memory enters cross-attention at the small scale of its
+    initialization).
     """
 
     def __init__(
@@ -166,9 +142,8 @@ class TransformerForDiffusion(nn.Module):
         p_drop_emb: float = 0.0,
         p_drop_attn: float = 0.01,
         causal_attn: bool = True,
-        time_as_cond: bool = True,
-        obs_as_cond: bool = True,
         n_cond_layers: int = 0,
+        memory_norm: bool = False,
     ):
         super().__init__()
         sizes = {
@@ -193,16 +168,6 @@ class TransformerForDiffusion(nn.Module):
         for name, p in (("p_drop_emb", p_drop_emb), ("p_drop_attn", p_drop_attn)):
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {name}={p}")
-        if not time_as_cond:
-            raise ValueError(
-                "time_as_cond=False (the step as an action-sequence token) is not supported: "
-                "only time_as_cond=True with obs_as_cond=True is implemented"
-            )
-        if not obs_as_cond:
-            raise ValueError(
-                "obs_as_cond=False (no observation tokens) is not supported: "
-                "only time_as_cond=True with obs_as_cond=True is implemented"
-            )
         self.input_dim, self.output_dim, self.horizon = input_dim, output_dim, horizon
         self.n_obs_steps, self.cond_dim, self.n_emb = n_obs_steps, cond_dim, n_emb
         self.n_cond_tokens = 1 + n_obs_steps  # the step token, then one token per frame
@@ -212,7 +177,7 @@ class TransformerForDiffusion(nn.Module):
         self.pos_emb = nn.Parameter(torch.zeros(1, horizon, n_emb))
         self.drop = nn.Dropout(p_drop_emb)  # shared by action and condition tokens
         # Condition tokens: the step code needs no weights; the encoder below refines it.
-        self.time_emb = SinusoidalStepEmbedding(n_emb)
+        self.time_emb = SinusoidalPosEmb(n_emb)
         self.cond_obs_emb = nn.Linear(cond_dim, n_emb)
         self.cond_pos_emb = nn.Parameter(torch.zeros(1, self.n_cond_tokens, n_emb))
         if n_cond_layers > 0:
@@ -229,6 +194,7 @@ class TransformerForDiffusion(nn.Module):
         else:
             self.mask = None
             self.memory_mask = None
+        self.memory_ln = nn.LayerNorm(n_emb) if memory_norm else nn.Identity()
         self.ln_f = nn.LayerNorm(n_emb)
         self.head = nn.Linear(n_emb, output_dim)
         self._init_weights()
@@ -289,40 +255,6 @@ class TransformerForDiffusion(nn.Module):
             {"params": [no_decay[name] for name in sorted(no_decay)], "weight_decay": 0.0},
         ]
 
-    def _step_tensor(self, timestep, batch: int, device: torch.device) -> torch.Tensor:
-        """``int | float | 0-d | (1,) | (B,)`` diffusion step(s) -> ``(B,)`` on ``device``."""
-        if isinstance(timestep, bool) or not isinstance(timestep, numbers.Real | torch.Tensor):
-            raise TypeError(
-                f"timestep must be an int, a float or a tensor, got {type(timestep).__name__}"
-            )
-        k = torch.as_tensor(timestep, device=device)
-        if k.ndim == 0 or k.shape == (1,):
-            return k.reshape(1).expand(batch)  # one step for the whole batch
-        if k.shape != (batch,):
-            raise ValueError(
-                f"timestep must be 0-d, (1,) or (B,)=({batch},), got shape {tuple(k.shape)}"
-            )
-        return k
-
-    def _check_inputs(self, sample: torch.Tensor, global_cond: torch.Tensor) -> None:
-        if sample.ndim != 3 or sample.shape[-1] != self.input_dim:
-            raise ValueError(
-                f"sample must be (B, T, input_dim)=(B, {self.horizon}, {self.input_dim}), "
-                f"got {tuple(sample.shape)}"
-            )
-        if sample.shape[1] != self.horizon:
-            raise ValueError(
-                f"sample has T={sample.shape[1]} steps but the model was built for "
-                f"horizon={self.horizon} (its position embeddings are learned per step)"
-            )
-        expected = (sample.shape[0], self.n_obs_steps * self.cond_dim)
-        if tuple(global_cond.shape) != expected:
-            raise ValueError(
-                f"global_cond must be (B, n_obs_steps * cond_dim)=({expected[0]}, "
-                f"{self.n_obs_steps} * {self.cond_dim}={expected[1]}), "
-                f"got {tuple(global_cond.shape)}"
-            )
-
     def forward(
         self,
         sample: torch.Tensor,
@@ -333,16 +265,15 @@ class TransformerForDiffusion(nn.Module):
         input_dim)`` noisy actions, ``timestep`` a number,
         0-d, ``(1,)`` or ``(B,)`` tensor (may be real-valued), ``global_cond (B, To * cond_dim)``
         frame-major observation features -> ``(B, T, output_dim)``."""
-        self._check_inputs(sample, global_cond)
         batch = sample.shape[0]
-        k = self._step_tensor(timestep, batch, sample.device)
+        k = steps_per_sample(timestep, batch, sample.device)  # (B,)
 
         # Condition tokens: [step, frame 0, ..., frame To-1], then a per-token encoder.
         step_token = self.time_emb(k).to(self.pos_emb.dtype)[:, None, :]  # (B,) -> (B, 1, E)
         frames = global_cond.reshape(batch, self.n_obs_steps, self.cond_dim)  # -> (B, To, cond)
         frame_tokens = self.cond_obs_emb(frames)  # (B, To, cond_dim) -> (B, To, E)
         cond_tokens = torch.cat([step_token, frame_tokens], dim=1)  # -> (B, S, E)
-        memory = self.encoder(self.drop(cond_tokens + self.cond_pos_emb))  # (B, S, E)
+        memory = self.memory_ln(self.encoder(self.drop(cond_tokens + self.cond_pos_emb)))
 
         # Action tokens through the decoder, attending to the memory.
         x = self.drop(self.input_emb(sample) + self.pos_emb)  # (B, T, input_dim) -> (B, T, E)

@@ -1,46 +1,24 @@
 """The noise-prediction network of Diffusion Policy (Chi et al., 2023, Sec. III-A, CNN-based):
 a 1-D temporal UNet over the action sequence, conditioned on the diffusion step and the
-observation through FiLM.
+observation through FiLM (a leaf: torch and the ``embeddings`` leaf).
 
-Read bottom-up: the sinusoidal step embedding, the two resampling layers, the
-Conv1d-GroupNorm-Mish block, the FiLM residual block, then the UNet that stacks them.
-Class and attribute names follow the reference Colab, so its published state dicts load
-with ``load_state_dict(strict=True)``. Only torch is needed: copy this file alone if you like.
+Read bottom-up: the two resampling layers, the Conv1d-GroupNorm-Mish block, the FiLM residual
+block, then the UNet that stacks them (the sinusoidal step embedding is in ``embeddings.py``).
+Class and attribute names follow the reference Colab and the official code (MIT-licensed, by
+the Diffusion Policy authors), so the Colab's published state dicts load with
+``load_state_dict(strict=True)``.
 
 Shapes: ``B`` batch, ``T`` sequence length (``pred_horizon``, 16 in the paper), ``C``
 channels. The UNet's public interface is ``(B, T, input_dim)``; inside, convolutions run on
-``(B, C, T)``.
+``(B, C, T)``. Shapes are checked where data enters the policy, not on every denoising step.
 """
 
-import math
-import numbers
 from collections.abc import Sequence
 
 import torch
 from torch import nn
 
-
-class SinusoidalPosEmb(nn.Module):
-    """The Transformer's sinusoidal position code, used here to embed the diffusion step ``k``.
-
-    Half of the ``dim`` outputs are ``sin(k * f_i)``, half ``cos(k * f_i)``, with frequencies
-    ``f_i`` spaced geometrically from 1 down to 1/10000: nearby steps get similar codes, far
-    ones different codes, and the MLP after it can read the step at any scale.
-    """
-
-    def __init__(self, dim: int):
-        super().__init__()
-        if dim < 4 or dim % 2:
-            raise ValueError(f"dim must be even and >= 4 (half sin, half cos), got {dim}")
-        self.dim = dim
-
-    def forward(self, k: torch.Tensor) -> torch.Tensor:
-        """``k (B,)`` diffusion steps (any real dtype) -> ``(B, dim)`` embedding."""
-        half = self.dim // 2
-        exponents = torch.arange(half, device=k.device, dtype=torch.float32) / (half - 1)
-        freqs = torch.exp(-math.log(10000.0) * exponents)  # (half,) from 1 to 1e-4
-        angles = k.float()[:, None] * freqs[None, :]  # (B,) -> (B, half)
-        return torch.cat([angles.sin(), angles.cos()], dim=-1)  # (B, dim)
+from dp_tutorial.embeddings import SinusoidalPosEmb, steps_per_sample
 
 
 class Downsample1d(nn.Module):
@@ -124,6 +102,11 @@ class ConditionalResidualBlock1D(nn.Module):
             if in_channels != out_channels
             else nn.Identity()
         )
+
+    def film_layer(self) -> nn.Linear:
+        """The layer that maps Mish of the condition to this block's FiLM numbers, ``(B,
+        cond_dim) -> (B, 2 out_channels)``: scales first, then shifts (public seam)."""
+        return self.cond_encoder[1]
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """``x (B, in_channels, T)``, ``cond (B, cond_dim)`` -> ``(B, out_channels, T)``."""
@@ -214,52 +197,23 @@ class ConditionalUnet1D(nn.Module):
     # forward() = denoise(sample, condition(timestep, global_cond)). Each block reads the
     # condition only through its ``cond_encoder`` (Mish -> Linear to 2 x out_channels FiLM
     # numbers), so code that precomputes FiLM (e.g. for fast inference) can swap those modules
-    # and call ``denoise`` with what they expect.
+    # and call ``denoise`` with what they expect. These three methods are documented API.
 
     def step_embedding(self, timestep, batch: int, device: torch.device) -> torch.Tensor:
-        """Diffusion step(s) -> their embedding ``(B, diffusion_step_embed_dim)``.
-
-        ``timestep``: an int or float, a 0-d or ``(1,)`` tensor (one step for the whole batch),
-        or a ``(B,)`` tensor (one per sample). Floats are allowed (continuous-time objectives).
-        """
-        if isinstance(timestep, bool) or not isinstance(timestep, numbers.Real | torch.Tensor):
-            raise TypeError(
-                f"timestep must be an int, a 0-d tensor or a (B,) tensor, got {type(timestep)}"
-            )
-        k = torch.as_tensor(timestep, device=device)
-        if k.ndim == 0 or k.shape == (1,):
-            k = k.reshape(1).expand(batch)  # one step for the whole batch: () -> (B,)
-        elif k.shape != (batch,):
-            raise ValueError(
-                f"timestep must be 0-d, (1,) or (B,)=({batch},), got shape {tuple(k.shape)}"
-            )
+        """Diffusion step(s) (a number, a 0-d/``(1,)`` tensor, or ``(B,)``) -> their embedding
+        ``(B, diffusion_step_embed_dim)``."""
+        k = steps_per_sample(timestep, batch, device)  # (B,)
         return self.diffusion_step_encoder(k)  # (B,) -> (B, diffusion_step_embed_dim)
 
     def condition(self, timestep, global_cond: torch.Tensor) -> torch.Tensor:
         """The condition every residual block receives: ``[step embedding ; global_cond]``,
         ``(B, diffusion_step_embed_dim + global_cond_dim)``."""
-        batch = global_cond.shape[0]
-        if global_cond.shape != (batch, self.global_cond_dim):
-            raise ValueError(
-                f"global_cond must be (B, global_cond_dim)=({batch}, {self.global_cond_dim}), "
-                f"got {tuple(global_cond.shape)}"
-            )
-        step = self.step_embedding(timestep, batch, global_cond.device)  # (B, dsed)
+        step = self.step_embedding(timestep, global_cond.shape[0], global_cond.device)
         return torch.cat([step, global_cond], dim=-1)  # (B, dsed + global_cond_dim)
 
     def denoise(self, sample: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """The UNet body: ``sample (B, T, input_dim)`` and the blocks' condition ``cond (B, C)``
         (as :meth:`condition` builds it) -> ``(B, T, input_dim)``."""
-        levels_down = len(self.down_dims) - 1
-        if sample.ndim != 3 or sample.shape[-1] != self.input_dim:
-            raise ValueError(
-                f"sample must be (B, T, {self.input_dim}), got {tuple(sample.shape)}"
-            )
-        if sample.shape[1] % 2**levels_down:
-            raise ValueError(
-                f"sequence length T={sample.shape[1]} must be divisible by 2**{levels_down}="
-                f"{2**levels_down} so that {levels_down} halvings and doublings restore it"
-            )
         x = sample.transpose(1, 2)  # (B, T, input_dim) -> (B, input_dim, T)
         skips = []
         for res1, res2, downsample in self.down_modules:
@@ -285,9 +239,4 @@ class ConditionalUnet1D(nn.Module):
         """Predict the objective's target (the noise, ``x_0`` or a velocity): ``sample (B, T,
         input_dim)``, ``timestep`` int, 0-d or ``(B,)``, ``global_cond (B, global_cond_dim)``
         -> ``(B, T, input_dim)``."""
-        if sample.ndim == 3 and global_cond.shape[0] != sample.shape[0]:
-            raise ValueError(
-                f"global_cond must be (B, global_cond_dim)=({sample.shape[0]}, "
-                f"{self.global_cond_dim}), got {tuple(global_cond.shape)}"
-            )
         return self.denoise(sample, self.condition(timestep, global_cond))

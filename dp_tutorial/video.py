@@ -1,20 +1,25 @@
-"""Rollout videos for the Diffusion Policy tutorial: frames -> H.264 mp4 or GIF, shown inline.
+"""Rollout videos for the Diffusion Policy tutorial: frames -> H.264 mp4 or GIF, shown inline
+(a leaf: numpy, imageio and the ``files`` leaf; IPython when showing one).
 
 Uses imageio with imageio-ffmpeg's bundled FFmpeg (no system FFmpeg, no scikit-video). The mp4
-is H.264 in yuv420p with even dimensions, which is what browsers, Jupyter and Colab play.
-Imports only numpy and imageio (IPython lazily), so the file can be copied alone.
+is H.264 in yuv420p with even dimensions, which is what browsers, Jupyter and Colab play. A
+video is written to a temporary file and moved into place only once the writer has finished
+and, for an mp4, FFmpeg counts every frame in it: a writer that stopped early (FFmpeg killed by
+a Ctrl-C, a full disk) leaves no truncated video under the final name.
 """
 
 from __future__ import annotations
 
 import base64
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import imageio.v2 as imageio
+import imageio_ffmpeg
 import numpy as np
+
+from dp_tutorial.files import atomic_path
 
 
 def _check_frames(frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
@@ -36,24 +41,6 @@ def _check_frames(frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
     return stack
 
 
-def _atomic_write(path: str | os.PathLike, write) -> Path:
-    """Call ``write(tmp_path)`` on a temp file beside ``path``, then move it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)  # read it (the only portable way), then restore it
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 is for the temp file, not the video
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
-
-
 def write_mp4(frames, path: str | os.PathLike, fps: float = 10) -> Path:
     """Write frames (list or array of (H, W, 3) uint8) as a browser-playable H.264 mp4."""
     stack = _check_frames(frames)
@@ -64,14 +51,20 @@ def write_mp4(frames, path: str | os.PathLike, fps: float = 10) -> Path:
     if pad_h or pad_w:
         stack = np.pad(stack, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
 
-    def write(tmp: str) -> None:
+    with atomic_path(path) as tmp:
         with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
                                 pixelformat="yuv420p", macro_block_size=1,
                                 output_params=["-movflags", "+faststart"]) as writer:  # fmt: skip
             for frame in stack:
                 writer.append_data(frame)
-
-    return _atomic_write(path, write)
+        try:
+            frames_in_file, _ = imageio_ffmpeg.count_frames_and_secs(str(tmp))
+        except (OSError, RuntimeError) as error:
+            frames_in_file = f"none readable ({str(error).splitlines()[0][:80]})"
+        if frames_in_file != len(stack):
+            raise OSError(f"writing {path} stopped early: the video holds {frames_in_file} of "
+                          f"{len(stack)} frames; nothing was kept")
+    return Path(path)
 
 
 def write_gif(frames, path: str | os.PathLike, fps: float = 10) -> Path:
@@ -80,10 +73,9 @@ def write_gif(frames, path: str | os.PathLike, fps: float = 10) -> Path:
     if fps <= 0:
         raise ValueError(f"fps must be positive, got {fps}")
 
-    def write(tmp: str) -> None:
+    with atomic_path(path) as tmp:
         imageio.mimsave(tmp, list(stack), format="GIF", duration=1.0 / fps, loop=0)
-
-    return _atomic_write(path, write)
+    return Path(path)
 
 
 def show_video(path: str | os.PathLike, width: int = 384):

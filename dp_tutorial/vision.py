@@ -1,12 +1,12 @@
 """The visual observation encoder of Diffusion Policy (Chi et al., 2023, Sec. III-B): a ResNet
-trunk with GroupNorm instead of BatchNorm, optional spatial-softmax pooling, random/centre
-crop, and one encoder per camera.
+trunk with GroupNorm instead of BatchNorm, optional spatial-softmax pooling and a random/centre
+crop (a leaf: torch and torchvision).
 
 Read bottom-up: the torchvision ResNet, the BatchNorm -> GroupNorm swap, spatial softmax
-(soft arg-max keypoints), the crop, then ``ImageEncoder`` and ``MultiCameraEncoder``.
+(soft arg-max keypoints), the crop, then ``ImageEncoder``.
 With ``pool="avg"`` and ``group_norm=True`` the ``backbone`` is exactly the reference Colab's
 ``vision_encoder`` (ResNet-18, fc removed, GroupNorm with 16 channels per group), so its
-state dict loads into ``ImageEncoder().backbone``. Only torch and torchvision are needed.
+state dict loads into ``ImageEncoder().backbone``.
 
 Images are ``(B, 3, H, W)`` floats in [0, 1]. ImageNet normalization is applied only with
 pretrained weights by default (``imagenet_norm=None``): a pretrained trunk expects the
@@ -14,7 +14,7 @@ statistics it was trained on, while a trunk trained from scratch (the Colab's, a
 tutorial's default) sees the raw [0, 1] image, so the Colab's checkpoints keep working.
 """
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
 import torch
 import torchvision
@@ -255,37 +255,3 @@ class ImageEncoder(nn.Module):
         lead = images.shape[:-3]
         out = self.encode(images.reshape(-1, *self.input_shape))  # (N, 3, H, W) -> (N, out_dim)
         return out.reshape(*lead, self.out_dim)
-
-
-class MultiCameraEncoder(nn.Module):
-    """One ``ImageEncoder`` per camera (no weight sharing, as in the paper), features
-    concatenated in the cameras' order.
-
-    ``cameras``: a mapping ``name -> encoder``, or a sequence of names with ``encoder_kwargs``
-    for an ``ImageEncoder`` each.
-    """
-
-    def __init__(self, cameras: Mapping[str, nn.Module] | Sequence[str], **encoder_kwargs):
-        super().__init__()
-        if isinstance(cameras, str):
-            raise TypeError(f"cameras must be a mapping or a list of names, got {cameras!r}")
-        if isinstance(cameras, Mapping):
-            if encoder_kwargs:
-                raise TypeError(
-                    f"encoder_kwargs {sorted(encoder_kwargs)} apply to camera names, not encoders"
-                )
-            encoders = dict(cameras)
-        else:
-            encoders = {name: ImageEncoder(**encoder_kwargs) for name in cameras}
-        if not encoders:
-            raise ValueError("cameras must name at least one camera")
-        self.encoders = nn.ModuleDict(encoders)
-        self.out_dim = sum(enc.out_dim for enc in self.encoders.values())
-
-    def forward(self, images: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """``{camera: (..., 3, H, W)}`` -> ``(..., out_dim)``."""
-        if set(images) != set(self.encoders):
-            raise ValueError(
-                f"expected images for cameras {sorted(self.encoders)}, got {sorted(images)}"
-            )
-        return torch.cat([enc(images[name]) for name, enc in self.encoders.items()], dim=-1)

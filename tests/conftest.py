@@ -97,3 +97,27 @@ def keypoint_policy():
 
     torch.manual_seed(0)
     return DiffusionPolicy(PolicyConfig(obs_type="keypoints", **TINY), low_dim_stats(20)).eval()
+
+
+@pytest.fixture
+def tiny_dir(tmp_path) -> Path:
+    """A tiny synthetic store, as a directory (chunks of 4 frames, 8 x 8 images)."""
+    import zarr
+    from synthetic import write_store
+
+    path = tmp_path / STORE_NAME
+    write_store(zarr.open_group(str(path), mode="w"))
+    return path
+
+
+@pytest.fixture
+def tiny_zip(tmp_path) -> Path:
+    """The same tiny store as one zip."""
+    import zarr
+    from synthetic import write_store
+
+    path = tmp_path / f"{STORE_NAME}.zip"
+    store = zarr.storage.ZipStore(str(path), mode="w")
+    write_store(zarr.open_group(store, mode="w"))
+    store.close()
+    return path

@@ -1,5 +1,6 @@
 """Synthetic Push-T stores for tests that must run without the real data: the real layout and
-dtypes, with values that encode their frame number so that tests can tell which frame they got."""
+dtypes, with values that encode their frame number so that tests can tell which frame they got;
+and the reference Colab's per-sample window function, which the vectorized one must equal."""
 
 from pathlib import Path
 
@@ -39,3 +40,30 @@ def training_store(folder: Path) -> Path:
     write_store(zarr.open_group(str(folder / STORE_NAME), mode="w"), chunk=16,
                 lengths=TRAINING_LENGTHS, image_size=96)
     return folder
+
+
+def sample_sequence(train_data, sequence_length, buffer_start_idx, buffer_end_idx,
+                    sample_start_idx, sample_end_idx) -> dict[str, np.ndarray]:
+    """One window of every array, as the reference Colab cuts it: the real frames in the
+    middle, the episode's edge frames repeated as padding: ``(sequence_length, ...)`` each."""
+    if buffer_end_idx - buffer_start_idx != sample_end_idx - sample_start_idx or not (
+        0 <= sample_start_idx < sample_end_idx <= sequence_length
+    ):
+        raise ValueError(f"inconsistent window: buffer [{buffer_start_idx}, {buffer_end_idx}) "
+                         f"into sample [{sample_start_idx}, {sample_end_idx})")
+    window = {}
+    for key, array in train_data.items():
+        real = array[buffer_start_idx:buffer_end_idx]
+        out = np.empty((sequence_length, *array.shape[1:]), dtype=array.dtype)
+        out[:sample_start_idx] = real[0]  # before the episode: its first frame
+        out[sample_start_idx:sample_end_idx] = real
+        out[sample_end_idx:] = real[-1]  # after the episode: its last frame
+        window[key] = out
+    return window
+
+
+def chunk_files(store: Path, key: str) -> list[Path]:
+    """The chunk files of one array of a directory store (to damage them in tests)."""
+    folder = store / key
+    return sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith(".")
+                  and p.name not in ("zarr.json", ".zarray", ".zattrs"))

@@ -6,7 +6,14 @@ import pytest
 import torch
 from tiny_policies import TINY, image_stats, low_dim_stats
 
-from dp_tutorial.cpu_speed import FastMish, int8_available, quantize_int8, to_int8, use_fast_mish
+from dp_tutorial.cpu_speed import (
+    FastMish,
+    Int8UNet,
+    int8_available,
+    quantize_int8,
+    to_int8,
+    use_fast_mish,
+)
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
 from dp_tutorial.unet import ConditionalUnet1D
 
@@ -86,7 +93,8 @@ def test_int8_conv2d_computes_the_float_convolution(conv, layout):
 @needs_int8
 def test_int8_policy_predicts_close_to_fp32_and_traces_per_shape(keypoint_policy):
     int8 = to_int8(keypoint_policy)
-    assert int8.is_int8 and not getattr(keypoint_policy, "is_int8", False)
+    assert type(int8) is DiffusionPolicy  # the same class, other modules: no subclass
+    assert isinstance(int8.noise_pred_net, Int8UNet)
     assert isinstance(keypoint_policy.noise_pred_net.final_conv[1], torch.nn.Conv1d)  # untouched
     net = int8.noise_pred_net
     torch.manual_seed(0)
@@ -114,17 +122,13 @@ def test_int8_policy_predicts_close_to_fp32_and_traces_per_shape(keypoint_policy
 
 
 @needs_int8
-def test_int8_unet_names_bad_steps_and_shapes(keypoint_policy):
+def test_int8_unet_names_bad_steps(keypoint_policy):
     net = to_int8(keypoint_policy).noise_pred_net
     sample, cond = torch.randn(2, 16, 2), torch.zeros(2, 40)
     with pytest.raises(ValueError, match=r"in \[0, 100\), got 100..100"):
         net(sample, 100, cond)
     with pytest.raises(ValueError, match="whole numbers"):
         net(sample, torch.tensor([3.5, 4.0]), cond)
-    with pytest.raises(ValueError, match=r"\(B, 40\), got \(2, 39\)"):
-        net(sample, 3, torch.zeros(2, 39))
-    with pytest.raises(ValueError, match="B=2 as in global_cond"):
-        net(torch.randn(3, 16, 2), 3, cond)
     torch.testing.assert_close(net(sample, 3.0, cond), net(sample, 3, cond))
 
 
@@ -161,22 +165,15 @@ def test_int8_image_policy_encodes_close_to_fp32():
 
 
 @needs_int8
-def test_int8_samplers_are_built_once_per_setting(keypoint_policy):
+def test_int8_copy_takes_every_sampling_setting(keypoint_policy):
     int8 = to_int8(keypoint_policy)
     obs = np.full((1, 2, 20), 256.0, np.float32)
     for steps in (3, 5, 3):
         out = int8.predict_action(obs, num_inference_steps=steps, return_trajectory=True)
         assert out["trajectory"].shape[0] == steps + 1
-    made = int8.make_sampler
-    assert made(3, None) is made(3, None) and made(3, "ddpm") is not made(3, None)
     default = int8.config.num_inference_steps
-    int8.predict_action(obs)  # caches the sampler for the current default
-    try:  # a changed default is seen, not the sampler cached for the old one
-        int8.config.num_inference_steps = default + 1
-        out = int8.predict_action(obs, return_trajectory=True)
-        assert out["trajectory"].shape[0] == default + 2
-    finally:
-        int8.config.num_inference_steps = default
+    out = int8.predict_action(obs, return_trajectory=True, timestep_spacing="trailing")
+    assert out["trajectory"].shape[0] == default + 1
 
 
 @needs_int8

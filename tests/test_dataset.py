@@ -1,59 +1,25 @@
-"""dataset.py: window indexing (property tests and hand-checked cases), normalization, opening
-both store forms, clear errors, download with a fake downloader, the datasets on synthetic and
-real data, DataLoader batching, and the image scale against the environment."""
-
-import hashlib
-import subprocess
-import sys
-import zipfile
-from pathlib import Path
+"""dataset.py: window indexing (property tests and hand-checked cases against the Colab's
+per-sample window function), the horizons, the episode split, the datasets on synthetic and real
+data, DataLoader batching, and the image scale against the environment."""
 
 import numpy as np
 import pytest
 import torch
-import zarr
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from hypothesis.extra import numpy as hnp
-
-# ---------------------------------------------------------------- synthetic stores
-from synthetic import TINY_LENGTHS, tiny_arrays, write_store  # noqa: E402
+from synthetic import TINY_LENGTHS, sample_sequence, tiny_arrays
 from torch.utils.data import DataLoader, Subset
 
-from dp_tutorial import dataset as D
 from dp_tutorial.dataset import (
-    Horizons,
     PushTImageDataset,
     PushTStateDataset,
     create_sample_indices,
-    download_pusht,
-    get_data_path,
-    get_data_stats,
     make_dataloader,
-    normalize_data,
-    open_pusht_zarr,
-    sample_sequence,
     split_episodes,
-    unnormalize_data,
     window_frame_indices,
 )
-
-
-@pytest.fixture
-def tiny_dir(tmp_path) -> Path:
-    path = tmp_path / D.STORE_NAME
-    write_store(zarr.open_group(str(path), mode="w"))
-    return path
-
-
-@pytest.fixture
-def tiny_zip(tmp_path) -> Path:
-    path = tmp_path / D.ZIP_NAME
-    store = zarr.storage.ZipStore(str(path), mode="w")
-    write_store(zarr.open_group(store, mode="w"))
-    store.close()
-    return path
-
+from dp_tutorial.horizons import Horizons
+from dp_tutorial.normalize import unnormalize_data
 
 # ---------------------------------------------------------------- windows: hand-checked
 
@@ -137,60 +103,14 @@ def test_window_properties(lengths, data):
     np.testing.assert_array_equal(window_frame_indices(indices, length), frames)
 
 
-# ---------------------------------------------------------------- normalization
-
-finite = st.floats(-1e4, 1e4, allow_nan=False, width=32)
-
-
-@settings(max_examples=60, deadline=None)
-@given(
-    x=hnp.arrays(np.float32, hnp.array_shapes(min_dims=2, max_dims=3, max_side=6), elements=finite)
-)
-def test_normalization_round_trips_into_unit_range(x):
-    stats = get_data_stats(x)
-    assert stats["min"].dtype == np.float32 and stats["min"].shape == (x.shape[-1],)
-    normed = normalize_data(x, stats)
-    assert np.all(np.abs(normed) <= 1 + 1e-5)
-    float32_resolution = 1e-6 * max(1.0, float(np.abs(x).max()))
-    np.testing.assert_allclose(unnormalize_data(normed, stats), x, atol=4 * float32_resolution)
-    # Torch in, torch out, same numbers.
-    tensor = torch.from_numpy(x)
-    torch_normed = normalize_data(tensor, stats)
-    assert isinstance(torch_normed, torch.Tensor) and torch_normed.dtype == torch.float32
-    np.testing.assert_allclose(torch_normed.numpy(), normed, rtol=1e-6, atol=1e-6)
-
-
-def test_normalization_hits_minus_one_and_one_and_keeps_constants_finite():
-    x = np.array([[0.0, 5.0, 10.0], [4.0, 5.0, 30.0]], np.float32)
-    stats = get_data_stats(x)
-    normed = normalize_data(x, stats)
-    np.testing.assert_allclose(normed, [[-1, 0, -1], [1, 0, 1]])  # constant column -> 0
-    np.testing.assert_allclose(unnormalize_data(normed, stats), x)
-    np.testing.assert_allclose(unnormalize_data(np.zeros(3), stats), [2, 5, 20])
-
-
-def test_normalization_follows_tensor_dtype_and_accepts_tensor_stats():
-    stats = {"min": torch.tensor([0.0, 1.0]), "max": torch.tensor([2.0, 3.0])}
-    x = torch.tensor([[1.0, 3.0]], dtype=torch.float64)
-    out = normalize_data(x, stats)
-    assert out.dtype == torch.float64
-    torch.testing.assert_close(out, torch.tensor([[0.0, 1.0]], dtype=torch.float64))
-    np.testing.assert_allclose(unnormalize_data(np.array([[-1.0, -1.0]]), stats), [[0, 1]])
-
-
-def test_stats_of_empty_data_raise():
-    with pytest.raises(ValueError, match="non-empty"):
-        get_data_stats(np.zeros((0, 3)))
-
-
 # ---------------------------------------------------------------- horizons and split
 
 
 def test_horizon_checks_name_the_values():
     assert (Horizons().pad_before, Horizons().pad_after) == (1, 7)
-    with pytest.raises(ValueError, match="exceeds pred_horizon"):
+    with pytest.raises(ValueError, match="must fit in pred_horizon=8"):
         Horizons(pred_horizon=8, obs_horizon=2, action_horizon=8)
-    with pytest.raises(ValueError, match="positive ints"):
+    with pytest.raises(ValueError, match="integers >= 1"):
         Horizons(pred_horizon=16, obs_horizon=0)
 
 
@@ -205,152 +125,6 @@ def test_split_is_seeded_disjoint_and_holds_out_at_least_one():
         split_episodes(1, 0.5)
     with pytest.raises(ValueError, match="val_ratio"):
         split_episodes(5, 1.0)
-
-
-# ---------------------------------------------------------------- opening stores
-
-
-def test_both_tiny_store_forms_open_with_the_same_content(tiny_dir, tiny_zip):
-    for path in (tiny_dir, tiny_zip):
-        root = open_pusht_zarr(path)
-        np.testing.assert_array_equal(root["meta/episode_ends"][:], np.cumsum(TINY_LENGTHS))
-        assert root["data/img"].shape == (sum(TINY_LENGTHS), 8, 8, 3)
-
-
-def test_missing_path_names_the_expected_layout(tmp_path):
-    with pytest.raises(FileNotFoundError, match="meta/episode_ends"):
-        open_pusht_zarr(tmp_path / "nowhere.zarr")
-
-
-def test_a_file_that_is_not_a_store_is_refused(tmp_path):
-    bogus = tmp_path / "notes.zarr.zip"
-    bogus.write_text("hello")
-    with pytest.raises(ValueError, match="not a zarr store"):
-        open_pusht_zarr(bogus)
-    empty_zip = tmp_path / "empty.zip"
-    zipfile.ZipFile(empty_zip, "w").close()
-    with pytest.raises(ValueError, match="not a zarr store"):
-        open_pusht_zarr(empty_zip)
-    with pytest.raises(ValueError, match="not a zarr store"):
-        open_pusht_zarr(tmp_path)  # a plain folder
-
-
-def test_store_whose_arrays_disagree_on_length_is_refused(tmp_path):
-    path = tmp_path / "short.zarr"
-    root = zarr.open_group(str(path), mode="w")
-    write_store(root, skip=("data/action",))
-    root.create_array("data/action", data=np.zeros((5, 2), np.float32))
-    with pytest.raises(ValueError, match="ends at frame 30"):
-        open_pusht_zarr(path)
-
-
-def test_store_without_an_array_names_it(tmp_path):
-    path = tmp_path / "partial.zarr"
-    write_store(zarr.open_group(str(path), mode="w"), skip=("data/img", "data/keypoint"))
-    with pytest.raises(ValueError, match="lacks data/img, data/keypoint") as error:
-        open_pusht_zarr(path)
-    assert "data/state" in str(error.value)  # the layout is spelled out
-
-
-def test_real_store_opens_from_directory_and_zip_alike(zarr_dir, zarr_zip):
-    from_dir, from_zip = open_pusht_zarr(zarr_dir), open_pusht_zarr(zarr_zip)
-    np.testing.assert_array_equal(
-        from_dir["meta/episode_ends"][:], from_zip["meta/episode_ends"][:]
-    )
-    np.testing.assert_array_equal(from_dir["data/action"][:500], from_zip["data/action"][:500])
-    np.testing.assert_array_equal(from_dir["data/img"][777], from_zip["data/img"][777])
-
-
-# ---------------------------------------------------------------- finding and downloading
-
-
-@pytest.fixture
-def no_local_data(tmp_path, monkeypatch) -> Path:
-    """No $DP_TUTORIAL_DATA and an empty data/ folder: get_data_path must download."""
-    monkeypatch.delenv(D.ENV_VAR, raising=False)
-    data_dir = tmp_path / "data"
-    monkeypatch.setattr(D, "DEFAULT_DATA_DIR", data_dir)
-    return data_dir
-
-
-def test_lookup_order_argument_then_variable_then_data_dir(tiny_dir, tiny_zip, monkeypatch):
-    folder = tiny_dir.parent  # holds both forms; the directory is preferred
-    monkeypatch.setenv(D.ENV_VAR, str(tiny_zip))
-    assert get_data_path(folder) == tiny_dir
-    assert get_data_path(tiny_zip) == tiny_zip
-    assert get_data_path() == tiny_zip
-    monkeypatch.delenv(D.ENV_VAR)
-    monkeypatch.setattr(D, "DEFAULT_DATA_DIR", folder)
-    assert get_data_path(download=False) == tiny_dir
-    renamed = tiny_dir.rename(folder / "my_pusht.zarr")  # a store by any name, named directly
-    assert get_data_path(renamed) == renamed
-
-
-def test_a_named_place_without_data_is_an_error_not_a_download(tmp_path, monkeypatch):
-    with pytest.raises(FileNotFoundError, match="path="):
-        get_data_path(tmp_path / "missing", downloader=pytest.fail)
-    monkeypatch.setenv(D.ENV_VAR, str(tmp_path))
-    with pytest.raises(FileNotFoundError, match=D.ENV_VAR):
-        get_data_path(downloader=pytest.fail)
-
-
-def test_no_data_and_no_download_says_where_to_put_it(no_local_data):
-    with pytest.raises(FileNotFoundError, match=D.ZIP_NAME) as error:
-        get_data_path(download=False)
-    assert str(no_local_data.resolve()) in str(error.value)
-
-
-def test_download_is_atomic_and_verified(tmp_path):
-    payload = b"pretend zip bytes" * 1000
-
-    def good(file_id, destination):
-        destination.write_bytes(payload)
-
-    target = download_pusht(tmp_path, downloader=good, sha256=hashlib.sha256(payload).hexdigest())
-    assert target == tmp_path / D.ZIP_NAME and target.read_bytes() == payload
-    assert sorted(p.name for p in tmp_path.iterdir()) == [D.ZIP_NAME]  # no temp file left
-
-
-def test_checksum_failure_leaves_nothing(no_local_data):
-    def corrupt(file_id, destination):
-        assert file_id == D.GDRIVE_FILE_ID
-        destination.write_bytes(b"an HTML error page")
-
-    with pytest.raises(ValueError, match="sha256"):
-        get_data_path(downloader=corrupt)
-    assert list(no_local_data.iterdir()) == []
-
-
-@pytest.mark.parametrize("interruption", [ConnectionError("link dropped"), KeyboardInterrupt()])
-def test_interrupted_download_leaves_nothing_that_loads(no_local_data, interruption):
-    def interrupted(file_id, destination):
-        with open(destination, "wb") as f:
-            f.write(b"PK\x03\x04 half a zip")
-        raise interruption
-
-    expected = ConnectionError if isinstance(interruption, Exception) else KeyboardInterrupt
-    with pytest.raises(expected) as error:
-        get_data_path(downloader=interrupted)
-    if expected is ConnectionError:  # the offline message says where to put the file
-        assert "Offline?" in str(error.value) and str(no_local_data.resolve()) in str(error.value)
-    assert list(no_local_data.iterdir()) == []
-    with pytest.raises(FileNotFoundError):
-        get_data_path(download=False)
-
-
-def test_download_of_the_real_zip_then_opens(no_local_data, zarr_zip):
-    def copy_real(file_id, destination):
-        destination.write_bytes(zarr_zip.read_bytes())
-
-    path = get_data_path(downloader=copy_real)
-    assert path == no_local_data / D.ZIP_NAME
-    assert open_pusht_zarr(path)["meta/episode_ends"][-1] == 25650
-    assert get_data_path(downloader=pytest.fail) == path  # found next time, no second download
-
-
-def test_gdown_is_imported_only_when_downloading():
-    code = "import sys, dp_tutorial.dataset; assert 'gdown' not in sys.modules"
-    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 # ---------------------------------------------------------------- datasets on the tiny store
@@ -415,8 +189,10 @@ def test_bad_dataset_arguments_raise(tiny_dir):
         PushTStateDataset(tiny_dir, 8, 2, 4, split="val")
     with pytest.raises(ValueError, match="max_episodes"):
         PushTImageDataset(tiny_dir, 8, 2, 4, max_episodes=0)
-    with pytest.raises(ValueError, match="stats lack"):
+    with pytest.raises(ValueError, match=r"statistics obs\['min'\] must be 5 finite numbers"):
         PushTStateDataset(tiny_dir, 8, 2, 4, stats={"obs": {"min": 0, "max": 1}})
+    with pytest.raises(ValueError, match="statistics lack 'action'"):
+        PushTStateDataset(tiny_dir, 8, 2, 4, stats={"obs": {"min": [0] * 5, "max": [1] * 5}})
 
 
 # ---------------------------------------------------------------- datasets on the real data
@@ -523,41 +299,6 @@ def test_dataset_image_and_env_observation_share_a_scale(pusht_arrays, zarr_dir)
         assert 0.5 < rendered.max() <= 1.0 and 0.5 < recorded.max() <= 1.0
         assert np.abs(rendered - recorded).mean() < 0.02  # same picture, same [0, 1] scale
     env.close()
-
-
-# ---------------------------------------------------------------- damaged stores
-
-
-def _chunk_files(store: Path, key: str) -> list[Path]:
-    folder = store / key
-    return sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith(".")
-                  and p.name not in ("zarr.json", ".zarray", ".zattrs"))
-
-
-def test_a_missing_chunk_is_named_instead_of_read_as_zeros(tiny_dir):
-    chunks = _chunk_files(tiny_dir, "data/action")
-    assert len(chunks) > 1
-    chunks[1].unlink()
-    with pytest.raises(ValueError, match="data/action lacks 1 of its .* chunks"):
-        open_pusht_zarr(tiny_dir)
-
-
-def test_a_garbage_chunk_is_one_line(tiny_dir):
-    _chunk_files(tiny_dir, "data/state")[0].write_bytes(b"\x00garbage" * 5)
-    with pytest.raises(ValueError, match="cannot read data/state") as caught:
-        PushTStateDataset(tiny_dir, pred_horizon=4, obs_horizon=2, action_horizon=2)
-    assert "\n" not in str(caught.value)
-
-
-def test_a_bit_flipped_zip_fails_its_checksum(tiny_zip):
-    data = bytearray(tiny_zip.read_bytes())
-    with zipfile.ZipFile(tiny_zip) as archive:
-        member = max(archive.infolist(), key=lambda m: m.compress_size)
-    offset = member.header_offset + 30 + len(member.filename) + len(member.extra) + 5
-    data[offset] ^= 0xFF
-    tiny_zip.write_bytes(bytes(data))
-    with pytest.raises(ValueError, match="fails its CRC check"):
-        open_pusht_zarr(tiny_zip)
 
 
 def test_a_dataset_without_windows_names_the_horizon_and_the_longest_episode(tiny_dir):

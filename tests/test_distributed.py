@@ -81,13 +81,13 @@ def test_a_process_that_dies_stops_the_run_and_leaves_a_good_checkpoint(syntheti
                  DIE_AT_STEP="12")
     assert result.returncode != 0
     assert result.stderr.count("error: a process of this run failed") == 1  # the main one's
-    assert not list(out.glob(".*.tmp"))  # no half-written checkpoint
+    assert not list(out.glob(".*dp-tmp*"))  # no half-written checkpoint
     saved = torch.load(out / "last.pt", weights_only=True)  # the last epoch's, intact
-    assert saved["epoch"] >= 1 and saved["batch_in_epoch"] == 0
+    assert saved["epoch"] >= 1 and saved["step"] == saved["history"][-1]["step"]
 
 
 def test_processes_share_the_noise_stream_but_not_crops_or_dropout():
-    from dp_tutorial.train import Processes
+    from dp_tutorial.distributed import Processes
 
     draws, after = [], []
     for rank in (0, 1):

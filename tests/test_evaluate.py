@@ -15,7 +15,8 @@ from dp_tutorial.evaluate import (
     chunk_jumps,
     evaluate,
     main,
-    stack_history,
+    metrics_from_traces,
+    rollout,
 )
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
 
@@ -50,25 +51,29 @@ def test_metrics_follow_the_protocol_and_files_are_written(policy, tmp_path):
     assert not (tmp_path / "episode_100001.mp4").exists()
 
 
-def test_reruns_repeat_and_sequential_mode_runs_the_same_protocol(policy):
+def test_reruns_repeat_and_one_episode_runs_the_same_protocol(policy):
     cfg = EvalConfig(episodes=2, max_steps=16, videos=0)
     first = evaluate(policy, cfg, progress=False)
     again = evaluate(policy, cfg, progress=False)
     assert first["episodes"] == again["episodes"]  # seeded diffusion noise
-    sequential = evaluate(policy, EvalConfig(episodes=2, max_steps=16, videos=0, batched=False),
-                          progress=False)
-    assert [e["seed"] for e in sequential["episodes"]] == [100000, 100001]
-    assert all(e["steps"] == 16 or e["success"] for e in sequential["episodes"])
+    alone = evaluate(policy, EvalConfig(episodes=1, start_seed=100001, max_steps=16, videos=0),
+                     progress=False)
+    assert [e["seed"] for e in alone["episodes"]] == [100001]
+    assert all(e["steps"] == 16 or e["success"] for e in alone["episodes"])
 
 
-def test_stack_history_shapes():
-    from collections import deque
-
-    low = [deque([np.zeros(20), np.ones(20)]) for _ in range(3)]
-    assert stack_history(low).shape == (3, 2, 20)
-    images = [deque([{"image": np.zeros((3, 96, 96)), "agent_pos": np.zeros(2)}] * 2)]
-    stacked = stack_history(images)
-    assert stacked["image"].shape == (1, 2, 3, 96, 96) and stacked["agent_pos"].shape == (1, 2, 2)
+def test_traces_hold_every_step_and_the_metrics_come_from_them_alone(policy):
+    cfg = EvalConfig(episodes=2, max_steps=12, videos=0)
+    seen = []
+    traces, frames = rollout(policy, [100000, 100001], cfg, set(), torch.Generator(),
+                             on_steps=seen.append)
+    assert frames == {} and [len(t.actions) for t in traces] == [12, 12]
+    assert [t.plan_starts for t in traces] == [[0, 8], [0, 8]]  # a plan every Ta = 8 steps
+    assert all(len(t.coverage) == len(t.rewards) == 12 for t in traces)
+    assert sum(seen) == 2 * 12  # the progress bar counts control steps
+    metrics = metrics_from_traces(traces)
+    assert [e["steps"] for e in metrics["episodes"]] == [12, 12]
+    assert metrics["mean_max_reward"] == pytest.approx(np.mean([max(t.rewards) for t in traces]))
 
 
 def test_config_and_cli_errors(policy, tmp_path, capsys):
@@ -83,7 +88,8 @@ def test_config_and_cli_errors(policy, tmp_path, capsys):
                  "--max-steps", "8", "--videos", "0", "--no-progress"]) == 0
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert len(metrics["episodes"]) == 1 and metrics["episodes"][0]["steps"] == 8
-    assert metrics["int8"] is False
+    assert metrics["int8"] is False and metrics["checkpoint"] == str(path.resolve())
+    assert {"torch", "pymunk", "diffusers"} <= set(metrics["versions"])
 
 
 @pytest.mark.skipif(not int8_available(), reason="no fbgemm/x86 int8 kernels")
@@ -128,7 +134,7 @@ def test_select_action_in_a_plain_loop_equals_the_sequential_evaluation(policy):
     """One episode through reset()/select_action() in a hand-written gymnasium loop takes the
     same actions, and scores the same, as evaluate's one-environment path (same seed, same
     generator)."""
-    cfg = EvalConfig(episodes=1, max_steps=20, videos=0, batched=False, seed=5)
+    cfg = EvalConfig(episodes=1, max_steps=20, videos=0, seed=5)
     reference = evaluate(policy, cfg, progress=False)["episodes"][0]
 
     env = PushTEnv(obs_type="keypoints", legacy=True)
@@ -179,12 +185,15 @@ def test_jitter_of_hand_made_trajectories():
 
 
 def test_chunk_jumps_of_hand_made_chunks():
-    executed = [np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[5.0, 4.0], [6.0, 4.0]]),
-                np.array([[7.0, 4.0]])]
+    from dp_tutorial.evaluate import Trace
+
+    actions = [np.array(a) for a in ([0.0, 0.0], [1.0, 0.0], [5.0, 4.0], [6.0, 4.0], [7.0, 4.0])]
     planned = [np.array([[2.0, 0.0], [3.0, 0.0]]), np.array([[7.0, 4.0]]), np.zeros((0, 2))]
+    trace = Trace(seed=0, actions=actions, plan_starts=[0, 2, 4], plan_rest=planned)
     # Chunk 1 starts at (5, 4) where chunk 0 planned (2, 0): 5 px; chunk 2 where planned: 0.
-    assert chunk_jumps(executed, planned) == pytest.approx([5.0, 0.0])
-    assert chunk_jumps(executed[:1], planned[:1]) == []
+    assert chunk_jumps(trace) == pytest.approx([5.0, 0.0])
+    assert chunk_jumps(Trace(seed=0, actions=actions[:2], plan_starts=[0],
+                             plan_rest=planned[:1])) == []
 
 
 def test_metrics_carry_jitter_and_jumps(policy):
@@ -200,7 +209,7 @@ def test_the_action_horizon_can_change_at_evaluation(policy):
     four = evaluate(policy, EvalConfig(episodes=1, max_steps=10, videos=0, action_horizon=4),
                     progress=False)
     assert four["action_horizon"] == 4 and four["episodes"][0]["steps"] == 10
-    with pytest.raises(ValueError, match="at most 15 can be executed"):
+    with pytest.raises(ValueError, match=r"\[1, 17\) must fit in pred_horizon=16"):
         evaluate(policy, EvalConfig(episodes=1, action_horizon=16), progress=False)
 
 
@@ -208,7 +217,7 @@ def test_a_bad_output_place_is_refused_before_the_first_episode(policy, tmp_path
     def no_rollouts(*args, **kwargs):
         raise AssertionError("an episode ran before the output place was checked")
 
-    monkeypatch.setattr("dp_tutorial.evaluate.run_episodes", no_rollouts)
+    monkeypatch.setattr("dp_tutorial.evaluate.rollout", no_rollouts)
     a_file = tmp_path / "metrics.txt"
     a_file.write_text("x")
     with pytest.raises(FileExistsError, match="is a file"):

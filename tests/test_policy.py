@@ -73,7 +73,7 @@ def test_wrong_observation_shape_names_the_expected_shape(keypoint_policy):
 
 
 def test_missing_stats_are_named():
-    with pytest.raises(ValueError, match="lack \\['agent_pos'\\]"):
+    with pytest.raises(ValueError, match="statistics lack 'agent_pos'"):
         DiffusionPolicy(PolicyConfig(obs_type="image", **TINY), low_dim_stats(2))
 
 
@@ -88,7 +88,7 @@ def test_image_policy_encodes_both_frames_and_agent_pos():
     assert cond.shape == (2, 2 * (policy.obs_encoder.out_dim + 2))
     with pytest.raises(ValueError, match="image"):
         policy.predict_action({"image": torch.rand(2, 2, 3, 64, 64), "agent_pos": obs["agent_pos"]})
-    with pytest.raises(ValueError, match="need keys \\['agent_pos'\\]"):
+    with pytest.raises(ValueError, match=r"need keys \['image', 'agent_pos'\]; got \['image'\]"):
         policy.predict_action({"image": obs["image"]})
 
 

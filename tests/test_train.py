@@ -68,7 +68,9 @@ def test_tiny_run_writes_log_curve_and_loadable_checkpoint(tiny):
     assert (out / "loss_curve.png").stat().st_size > 1000
     raw = torch.load(out / "last.pt", weights_only=True)
     assert raw["epoch"] == 2 and raw["step"] == history[-1]["step"]
-    assert {"optimizer", "lr_scheduler", "ema", "rng", "ema_model", "model"} <= set(raw)
+    assert {"optimizer", "lr_scheduler", "ema", "step", "losses", "data", "ema_model",
+            "model"} <= set(raw)
+    assert len(raw["losses"]) == raw["step"]  # every step's loss: the log can be rebuilt
     ema_policy = DiffusionPolicy.load(out / "last.pt")
     raw_policy = DiffusionPolicy.load(out / "last.pt", use_ema=False)
     ema_w = next(iter(ema_policy.state_dict().values()))
@@ -94,14 +96,20 @@ def test_files_honour_the_umask_and_no_temp_file_stays(synth):
     assert not list(out.glob(".*"))
 
 
-def test_temp_files_of_a_killed_writer_are_cleaned_on_resume(synth):
+def test_only_its_own_temp_files_of_a_killed_writer_are_cleaned_on_resume(synth):
+    from dp_tutorial.files import temp_path_for
+
     cfg = synth(epochs=1)
     train(cfg, progress=False)
-    stale = Path(cfg.out) / ".last.pt.abc123.tmp"
+    stale = temp_path_for(Path(cfg.out) / "last.pt")  # what a writer killed mid-write leaves
     stale.write_bytes(b"half a checkpoint")
+    yours = [Path(cfg.out) / name for name in (".something.tmp", ".last.pt.mine.tmp", "notes.txt")]
+    for path in yours:
+        path.write_text("a file of yours")
     train(make_config("tiny", "keypoints", cfg.out, data=cfg.data, epochs=2), resume=True,
           progress=False)
     assert not stale.exists()
+    assert all(path.read_text() == "a file of yours" for path in yours)
 
 
 # ---------------------------------------------------------------- interrupts and resume
@@ -187,7 +195,9 @@ def test_ctrl_c_right_after_an_epoch_from_the_cli_does_not_repeat_it(synthetic_d
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(base, cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
     log = out / "log.jsonl"
+    deadline = time.monotonic() + 120
     while proc.poll() is None and not (log.exists() and log.stat().st_size):
+        assert time.monotonic() < deadline, "no log line within 2 minutes"
         time.sleep(0.01)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
@@ -331,7 +341,7 @@ def test_a_full_disk_while_saving_is_one_line_and_keeps_the_previous_checkpoint(
     assert "No space left on device" in err and "previous checkpoint" in err
     assert err.count("\n") == 1
     assert (Path(cfg.out) / "last.pt").read_bytes() == before
-    assert not list(Path(cfg.out).glob(".*.tmp"))
+    assert not list(Path(cfg.out).glob(".*dp-tmp*"))
 
 
 # ---------------------------------------------------------------- networks and objectives
@@ -422,15 +432,15 @@ def test_bad_flags_are_one_line_errors(flags, message, tmp_path, synthetic_data,
 
 
 def test_no_data_and_no_network_is_one_line(tmp_path, monkeypatch, capsys):
-    from dp_tutorial import dataset
+    from dp_tutorial import store
 
     monkeypatch.delenv("DP_TUTORIAL_DATA", raising=False)
-    monkeypatch.setattr(dataset, "DEFAULT_DATA_DIR", tmp_path / "data")
+    monkeypatch.setattr(store, "DEFAULT_DATA_DIR", tmp_path / "data")
 
     def offline(file_id, destination):
         raise ConnectionError("Failed to resolve 'drive.google.com'")
 
-    monkeypatch.setattr(dataset, "gdown_download", offline)
+    monkeypatch.setattr(store, "gdown_download", offline)
     assert main(["--preset", "tiny", "--out", str(tmp_path / "r"), "--no-progress"]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Offline?" in err

@@ -13,7 +13,6 @@ from torch import nn
 
 import dp_tutorial.transformer as transformer_module
 from dp_tutorial.transformer import (
-    SinusoidalStepEmbedding,
     TransformerForDiffusion,
     causal_self_attention_mask,
     condition_attention_mask,
@@ -246,19 +245,6 @@ def test_global_cond_changes_output(model: TransformerForDiffusion) -> None:
     assert diff.abs().amax(dim=(1, 2)).min() > 1e-3  # every sample's prediction moved
 
 
-def test_sinusoidal_step_embedding() -> None:
-    embed = SinusoidalStepEmbedding(8)
-    code = embed(torch.tensor([0, 1]))
-    assert code.shape == (2, 8)
-    torch.testing.assert_close(code[0], torch.tensor([0.0] * 4 + [1.0] * 4))  # sin 0, cos 0
-    freqs = torch.tensor([1.0, 10000 ** (-1 / 3), 10000 ** (-2 / 3), 1e-4])
-    torch.testing.assert_close(code[1], torch.cat([freqs.sin(), freqs.cos()]))
-    halfway = embed(torch.tensor([0.5]))  # real steps give codes between the integers'
-    assert not torch.allclose(halfway, code[0:1]) and not torch.allclose(halfway, code[1:2])
-    with pytest.raises(ValueError, match="dim=7"):
-        SinusoidalStepEmbedding(7)
-
-
 # ---- initialization and optimizer groups ----------------------------------------------------
 
 
@@ -342,24 +328,12 @@ def test_bad_options_rejected() -> None:
         small_model(n_cond_layers=-1)
     with pytest.raises(ValueError, match="p_drop_attn=1.5"):
         small_model(p_drop_attn=1.5)
-    with pytest.raises(ValueError, match="time_as_cond=False"):
-        small_model(time_as_cond=False)
-    with pytest.raises(ValueError, match="obs_as_cond=False"):
-        small_model(obs_as_cond=False)
 
 
-def test_bad_forward_inputs_rejected(model: TransformerForDiffusion) -> None:
+def test_bad_steps_rejected(model: TransformerForDiffusion) -> None:
+    """Shapes are checked where observations enter the policy; a step argument is coerced once
+    (embeddings.steps_per_sample), here as in the UNet."""
     sample, global_cond = small_inputs()
-    with pytest.raises(ValueError, match=r"\(B, 6, 3\), got \(4, 6, 2\)"):
-        model(sample[..., :2], 1, global_cond)  # wrong action width
-    with pytest.raises(ValueError, match=r"\(B, 6, 3\), got \(6, 3\)"):
-        model(sample[0], 1, global_cond)  # no batch axis
-    with pytest.raises(ValueError, match=r"T=5 .* horizon=6"):
-        model(sample[:, :5], 1, global_cond)
-    with pytest.raises(ValueError, match=r"\(4, 3 \* 5=15\), got \(4, 14\)"):
-        model(sample, 1, global_cond[:, :14])
-    with pytest.raises(ValueError, match=r"\(4, 3 \* 5=15\), got \(4, 3, 5\)"):
-        model(sample, 1, global_cond.reshape(BATCH, 3, 5))  # unflattened frames
     with pytest.raises(ValueError, match=r"\(B,\)=\(4,\), got shape \(3,\)"):
         model(sample, torch.tensor([1, 2, 3]), global_cond)
     with pytest.raises(ValueError, match=r"got shape \(4, 1\)"):
@@ -368,18 +342,28 @@ def test_bad_forward_inputs_rejected(model: TransformerForDiffusion) -> None:
         model(sample, True, global_cond)
 
 
+def test_memory_norm_normalizes_the_condition_tokens() -> None:
+    torch.manual_seed(0)
+    plain, normed = small_model(), small_model(memory_norm=True)
+    assert isinstance(normed.memory_ln, torch.nn.LayerNorm)
+    assert not list(plain.memory_ln.parameters())
+    sample, global_cond = small_inputs()
+    assert normed(sample, 3, global_cond).shape == sample.shape
+
+
 # ---- packaging ------------------------------------------------------------------------------
 
 
 def test_module_is_a_leaf() -> None:
-    """Only torch and the standard library: the file can be copied alone."""
+    """Only torch, the standard library and the embeddings leaf: copy it with embeddings.py."""
     tree = ast.parse(Path(transformer_module.__file__).read_text())
     imported = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            imported |= {alias.name.split(".")[0] for alias in node.names}
+            imported |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom):
             assert node.level == 0, f"relative import from {node.module!r}"
-            imported.add(node.module.split(".")[0])
-    assert "dp_tutorial" not in imported
-    assert imported - {"torch"} <= set(sys.stdlib_module_names), imported
+            imported.add(node.module)
+    ours = {name for name in imported if name.startswith("dp_tutorial")}
+    assert ours == {"dp_tutorial.embeddings"}
+    assert {n.split(".")[0] for n in imported - ours} - {"torch"} <= set(sys.stdlib_module_names)

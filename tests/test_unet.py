@@ -169,13 +169,7 @@ def test_lengths_divisible_by_four_round_trip(length):
 
 def test_bad_inputs_raise_clear_errors():
     net = tiny_unet()
-    sample, cond = torch.randn(2, 16, 2), torch.randn(2, 6)
-    with pytest.raises(ValueError, match=r"T=10 must be divisible by 2\*\*2=4"):
-        net(torch.randn(2, 10, 2), 0, cond)
-    with pytest.raises(ValueError, match=r"\(2, 6\), got \(2, 5\)"):
-        net(sample, 0, torch.randn(2, 5))
-    with pytest.raises(ValueError, match=r"\(B, T, 2\), got \(2, 16, 3\)"):
-        net(torch.randn(2, 16, 3), 0, cond)
+    sample, cond = torch.randn(2, 16, 2), torch.randn(2, 6)  # shapes: checked by the policy
     with pytest.raises(ValueError, match=r"\(B,\)=\(2,\), got shape \(3,\)"):
         net(sample, torch.tensor([1, 2, 3]), cond)
     with pytest.raises(ValueError, match="got shape"):

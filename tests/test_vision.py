@@ -14,7 +14,6 @@ from dp_tutorial.vision import (
     IMAGENET_STD,
     Crop,
     ImageEncoder,
-    MultiCameraEncoder,
     SpatialSoftmax,
     get_resnet,
     random_crop,
@@ -186,24 +185,3 @@ def test_imagenet_normalization_when_asked():
     std = torch.tensor(IMAGENET_STD)[:, None, None]
     with torch.no_grad():
         torch.testing.assert_close(enc(images), enc.backbone((images - mean) / std))
-
-
-def test_multi_camera_concatenates_per_camera_features():
-    torch.manual_seed(0)
-    # Small images keep this quick; the cameras may differ in size and encoder.
-    front = ImageEncoder(pool="spatial_softmax", num_keypoints=8, input_shape=(3, 64, 64))
-    wrist = ImageEncoder(input_shape=(3, 32, 32))
-    multi = MultiCameraEncoder({"front": front, "wrist": wrist}).eval()
-    assert multi.out_dim == 16 + 512
-    images = {"front": torch.rand(2, 3, 64, 64), "wrist": torch.rand(2, 3, 32, 32)}
-    with torch.no_grad():
-        out = multi(images)
-        separate = [front(images["front"]), wrist(images["wrist"])]
-    torch.testing.assert_close(out, torch.cat(separate, dim=-1))
-    by_name = MultiCameraEncoder(["a", "b"], input_shape=(3, 32, 32))
-    assert list(by_name.encoders) == ["a", "b"] and by_name.out_dim == 1024
-    assert by_name.encoders["a"] is not by_name.encoders["b"]
-    with pytest.raises(ValueError, match="front"):
-        multi({"front": images["front"]})
-    with pytest.raises(TypeError):
-        MultiCameraEncoder({"front": front}, pool="avg")

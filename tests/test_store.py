@@ -1,0 +1,248 @@
+"""store.py: opening both store forms, the layout, dtype, shape and completeness checks, damaged
+stores named in one line, finding the data and downloading it atomically with a fake
+downloader."""
+
+import hashlib
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+from synthetic import TINY_LENGTHS, chunk_files, write_store
+
+from dp_tutorial import store as S
+from dp_tutorial.dataset import PushTStateDataset
+from dp_tutorial.store import download_pusht, get_data_path, open_pusht_zarr
+
+# ---------------------------------------------------------------- opening stores
+
+
+def test_both_tiny_store_forms_open_with_the_same_content(tiny_dir, tiny_zip):
+    for path in (tiny_dir, tiny_zip):
+        root = open_pusht_zarr(path)
+        np.testing.assert_array_equal(root["meta/episode_ends"][:], np.cumsum(TINY_LENGTHS))
+        assert root["data/img"].shape == (sum(TINY_LENGTHS), 8, 8, 3)
+
+
+def test_missing_path_names_the_expected_layout(tmp_path):
+    with pytest.raises(FileNotFoundError, match="meta/episode_ends"):
+        open_pusht_zarr(tmp_path / "nowhere.zarr")
+
+
+def test_a_file_that_is_not_a_store_is_refused(tmp_path):
+    bogus = tmp_path / "notes.zarr.zip"
+    bogus.write_text("hello")
+    with pytest.raises(ValueError, match="not a zarr store"):
+        open_pusht_zarr(bogus)
+    empty_zip = tmp_path / "empty.zip"
+    zipfile.ZipFile(empty_zip, "w").close()
+    with pytest.raises(ValueError, match="not a zarr store"):
+        open_pusht_zarr(empty_zip)
+    with pytest.raises(ValueError, match="not a zarr store"):
+        open_pusht_zarr(tmp_path)  # a plain folder
+
+
+def test_store_whose_arrays_disagree_on_length_is_refused(tmp_path):
+    path = tmp_path / "short.zarr"
+    root = zarr.open_group(str(path), mode="w")
+    write_store(root, skip=("data/action",))
+    root.create_array("data/action", data=np.zeros((5, 2), np.float32))
+    with pytest.raises(ValueError, match="ends at frame 30"):
+        open_pusht_zarr(path)
+
+
+def test_store_without_an_array_names_it(tmp_path):
+    path = tmp_path / "partial.zarr"
+    write_store(zarr.open_group(str(path), mode="w"), skip=("data/img", "data/keypoint"))
+    with pytest.raises(ValueError, match="lacks data/img, data/keypoint") as error:
+        open_pusht_zarr(path)
+    assert "data/state" in str(error.value)  # the layout is spelled out
+
+
+def test_real_store_opens_from_directory_and_zip_alike(zarr_dir, zarr_zip):
+    from_dir, from_zip = open_pusht_zarr(zarr_dir), open_pusht_zarr(zarr_zip)
+    np.testing.assert_array_equal(
+        from_dir["meta/episode_ends"][:], from_zip["meta/episode_ends"][:]
+    )
+    np.testing.assert_array_equal(from_dir["data/action"][:500], from_zip["data/action"][:500])
+    np.testing.assert_array_equal(from_dir["data/img"][777], from_zip["data/img"][777])
+
+
+# ---------------------------------------------------------------- finding and downloading
+
+
+@pytest.fixture
+def no_local_data(tmp_path, monkeypatch) -> Path:
+    """No $DP_TUTORIAL_DATA and an empty data/ folder: get_data_path must download."""
+    monkeypatch.delenv(S.ENV_VAR, raising=False)
+    data_dir = tmp_path / "data"
+    monkeypatch.setattr(S, "DEFAULT_DATA_DIR", data_dir)
+    return data_dir
+
+
+def test_lookup_order_argument_then_variable_then_data_dir(tiny_dir, tiny_zip, monkeypatch):
+    folder = tiny_dir.parent  # holds both forms; the directory is preferred
+    monkeypatch.setenv(S.ENV_VAR, str(tiny_zip))
+    assert get_data_path(folder) == tiny_dir
+    assert get_data_path(tiny_zip) == tiny_zip
+    assert get_data_path() == tiny_zip
+    monkeypatch.delenv(S.ENV_VAR)
+    monkeypatch.setattr(S, "DEFAULT_DATA_DIR", folder)
+    assert get_data_path(download=False) == tiny_dir
+    renamed = tiny_dir.rename(folder / "my_pusht.zarr")  # a store by any name, named directly
+    assert get_data_path(renamed) == renamed
+
+
+def test_a_named_place_without_data_is_an_error_not_a_download(tmp_path, monkeypatch):
+    with pytest.raises(FileNotFoundError, match="path="):
+        get_data_path(tmp_path / "missing", downloader=pytest.fail)
+    monkeypatch.setenv(S.ENV_VAR, str(tmp_path))
+    with pytest.raises(FileNotFoundError, match=S.ENV_VAR):
+        get_data_path(downloader=pytest.fail)
+
+
+def test_no_data_and_no_download_says_where_to_put_it(no_local_data):
+    with pytest.raises(FileNotFoundError, match=S.ZIP_NAME) as error:
+        get_data_path(download=False)
+    assert str(no_local_data.resolve()) in str(error.value)
+
+
+def test_download_is_atomic_and_verified(tmp_path):
+    payload = b"pretend zip bytes" * 1000
+
+    def good(file_id, destination):
+        destination.write_bytes(payload)
+
+    target = download_pusht(tmp_path, downloader=good, sha256=hashlib.sha256(payload).hexdigest())
+    assert target == tmp_path / S.ZIP_NAME and target.read_bytes() == payload
+    assert sorted(p.name for p in tmp_path.iterdir()) == [S.ZIP_NAME]  # no temp file left
+
+
+def test_checksum_failure_leaves_nothing(no_local_data):
+    def corrupt(file_id, destination):
+        assert file_id == S.GDRIVE_FILE_ID
+        destination.write_bytes(b"an HTML error page")
+
+    with pytest.raises(ValueError, match="sha256"):
+        get_data_path(downloader=corrupt)
+    assert list(no_local_data.iterdir()) == []
+
+
+@pytest.mark.parametrize("interruption", [ConnectionError("link dropped"), KeyboardInterrupt()])
+def test_interrupted_download_leaves_nothing_that_loads(no_local_data, interruption):
+    def interrupted(file_id, destination):
+        with open(destination, "wb") as f:
+            f.write(b"PK\x03\x04 half a zip")
+        raise interruption
+
+    expected = ConnectionError if isinstance(interruption, Exception) else KeyboardInterrupt
+    with pytest.raises(expected) as error:
+        get_data_path(downloader=interrupted)
+    if expected is ConnectionError:  # the offline message says where to put the file
+        assert "Offline?" in str(error.value) and str(no_local_data.resolve()) in str(error.value)
+    assert list(no_local_data.iterdir()) == []
+    with pytest.raises(FileNotFoundError):
+        get_data_path(download=False)
+
+
+def test_download_of_the_real_zip_then_opens(no_local_data, zarr_zip):
+    def copy_real(file_id, destination):
+        destination.write_bytes(zarr_zip.read_bytes())
+
+    path = get_data_path(downloader=copy_real)
+    assert path == no_local_data / S.ZIP_NAME
+    assert open_pusht_zarr(path)["meta/episode_ends"][-1] == 25650
+    assert get_data_path(downloader=pytest.fail) == path  # found next time, no second download
+
+
+def test_gdown_is_imported_only_when_downloading():
+    code = "import sys, dp_tutorial.dataset, dp_tutorial.store; assert 'gdown' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ---------------------------------------------------------------- damaged stores
+
+
+def test_a_missing_chunk_is_named_instead_of_read_as_zeros(tiny_dir):
+    chunks = chunk_files(tiny_dir, "data/action")
+    assert len(chunks) > 1
+    chunks[1].unlink()
+    with pytest.raises(ValueError, match="data/action lacks 1 of its .* chunks"):
+        open_pusht_zarr(tiny_dir)
+
+
+def test_a_garbage_chunk_is_one_line(tiny_dir):
+    chunk_files(tiny_dir, "data/state")[0].write_bytes(b"\x00garbage" * 5)
+    with pytest.raises(ValueError, match="cannot read data/state") as caught:
+        PushTStateDataset(tiny_dir, pred_horizon=4, obs_horizon=2, action_horizon=2)
+    assert "\n" not in str(caught.value)
+
+
+def test_a_bit_flipped_zip_fails_its_checksum(tiny_zip):
+    data = bytearray(tiny_zip.read_bytes())
+    with zipfile.ZipFile(tiny_zip) as archive:
+        member = max(archive.infolist(), key=lambda m: m.compress_size)
+    offset = member.header_offset + 30 + len(member.filename) + len(member.extra) + 5
+    data[offset] ^= 0xFF
+    tiny_zip.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="fails its CRC check"):
+        open_pusht_zarr(tiny_zip)
+
+
+
+
+# ---------------------------------------------------------------- bad data, by array
+
+
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("data/action", np.zeros((30, 3), np.float32), r"data/action is float32 \(30, 3\)"),
+    ("data/keypoint", np.zeros((30, 8, 2), np.float32), r"data/keypoint is float32 \(30, 8, 2\)"),
+    ("data/state", np.zeros((30, 5), np.int64), r"data/state is int64 \(30, 5\)"),
+    ("meta/episode_ends", np.array([6, 6, 18, 30]), "must increase strictly"),
+])
+def test_an_array_of_the_wrong_shape_or_dtype_is_named(tmp_path, key, value, message):
+    path = tmp_path / "bad.zarr"
+    root = zarr.open_group(str(path), mode="w")
+    write_store(root, skip=(key,))
+    root.create_array(key, data=value)
+    with pytest.raises(ValueError, match=message) as caught:
+        open_pusht_zarr(path)
+    assert "a Push-T store holds" in str(caught.value) or "episode_ends" in str(caught.value)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+@pytest.mark.parametrize("key", ["data/action", "data/state", "data/keypoint"])
+def test_non_finite_values_are_named_by_array_and_frame_before_training(tmp_path, key, bad):
+    from synthetic import tiny_arrays
+
+    path = tmp_path / "nan.zarr"
+    root = zarr.open_group(str(path), mode="w")
+    write_store(root, skip=(key,))
+    value = tiny_arrays()[key].copy()
+    value[13] = bad
+    root.create_array(key, data=value, chunks=(4, *value.shape[1:]))
+    with pytest.raises(ValueError, match=f"{key} holds {bad} at frame 13"):
+        PushTStateDataset(path, 8, 2, 4, obs_type="keypoints")
+
+
+def test_a_garbage_chunk_prints_one_line_and_no_asyncio_pages(tiny_dir):
+    chunk_files(tiny_dir, "data/action")[2].write_bytes(b"\x00garbage" * 50)
+    code = ("import sys; from dp_tutorial.dataset import PushTStateDataset\n"
+            "try:\n    PushTStateDataset(sys.argv[1], 8, 2, 4)\n"
+            "except ValueError as e:\n    print('refused:', e)\n")
+    done = subprocess.run([sys.executable, "-c", code, str(tiny_dir)], capture_output=True,
+                          text=True, timeout=120)
+    assert "refused:" in done.stdout and "cannot read data/action" in done.stdout
+    assert "Task was destroyed" not in done.stderr and done.stderr.strip() == "", done.stderr
+
+
+def test_an_empty_data_variable_is_an_error(monkeypatch):
+    monkeypatch.setenv(S.ENV_VAR, "")  # set but empty: nothing is named, nothing downloads
+    monkeypatch.setattr(S, "DEFAULT_DATA_DIR", Path("/nonexistent"))
+    with pytest.raises(FileNotFoundError):
+        get_data_path(download=False)
+    with pytest.raises(FileNotFoundError, match="path is empty"):
+        get_data_path("")
