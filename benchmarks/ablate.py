@@ -122,7 +122,7 @@ def train_variant(name: str, variant: Variant, runs: Path, epochs: int, seed: in
     resume = checkpoint.is_file()
     if resume:
         saved = torch.load(checkpoint, weights_only=True, map_location="cpu")
-        if saved["epoch"] >= cfg.epochs and saved["batch_in_epoch"] == 0:
+        if saved["epoch"] >= cfg.epochs:
             history = saved["history"]
             return _training_figures(cfg, history)
     history = train(cfg, resume=resume, progress=False)

@@ -23,7 +23,8 @@ import time
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from dp_tutorial.dataset import PushTImageDataset, get_data_path, make_dataloader
+from dp_tutorial.dataset import PushTImageDataset, make_dataloader
+from dp_tutorial.store import get_data_path
 
 PEAK_RSS = """
 import resource, sys, time

@@ -31,7 +31,7 @@ def steps_per_second(obs_type: str, steps: int, seed: int = 0) -> tuple[float, f
 
 
 def fidelity(data: str | None) -> None:
-    from dp_tutorial.dataset import get_data_path, open_pusht_zarr
+    from dp_tutorial.store import get_data_path, open_pusht_zarr
 
     root = open_pusht_zarr(get_data_path(data))
     ends = np.asarray(root["meta/episode_ends"][:])

@@ -34,18 +34,23 @@ def main() -> None:
         policy = DiffusionPolicy(make_config("cpu", "keypoints", "unused").policy, stats)
     steps = None if args.sampler == "ddpm" else args.num_inference_steps
     results = {}
+    settings = dict(videos=0, sampler=args.sampler, num_inference_steps=steps)
     for batched in (True, False):
-        cfg = EvalConfig(episodes=args.episodes, videos=0, batched=batched, sampler=args.sampler,
-                         num_inference_steps=steps)
-        metrics = evaluate(policy, cfg, progress=False)
-        env_steps = sum(e["steps"] for e in metrics["episodes"])
-        results[batched] = metrics["seconds"]
-        print(f"{'batched   ' if batched else 'sequential'}: {metrics['seconds']:7.1f} s, "
-              f"{env_steps / metrics['seconds']:6.0f} env steps/s, mean max reward "
-              f"{metrics['mean_max_reward']:.3f}, success {metrics['success_rate']:.0%}",
-              flush=True)
+        if batched:  # every environment in one predict_action call per decision
+            runs = [evaluate(policy, EvalConfig(episodes=args.episodes, **settings),
+                             progress=False)]
+        else:  # one environment at a time
+            runs = [evaluate(policy, EvalConfig(episodes=1, start_seed=100_000 + k, **settings),
+                             progress=False) for k in range(args.episodes)]
+        episodes = [e for metrics in runs for e in metrics["episodes"]]
+        seconds = sum(metrics["seconds"] for metrics in runs)
+        results[batched] = seconds
+        print(f"{'batched   ' if batched else 'sequential'}: {seconds:7.1f} s, "
+              f"{sum(e['steps'] for e in episodes) / seconds:6.0f} env steps/s, mean max reward "
+              f"{np.mean([e['max_reward'] for e in episodes]):.3f}, success "
+              f"{np.mean([e['success'] for e in episodes]):.0%}", flush=True)
     print(f"speed-up of batching: {results[False] / results[True]:.1f}x "
-          f"({args.episodes} episodes, {metrics['sampler']}-{metrics['num_inference_steps']})")
+          f"({args.episodes} episodes, {runs[0]['sampler']}-{runs[0]['num_inference_steps']})")
 
 
 if __name__ == "__main__":

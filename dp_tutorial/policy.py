@@ -222,17 +222,14 @@ def build_noise_scheduler(config: PolicyConfig):
 
 def _as_tensor(name: str, x, device: torch.device, keep_uint8: bool = False) -> torch.Tensor:
     """Any array as a finite float32 tensor on ``device`` (uint8 frames kept as such if asked)."""
-    if isinstance(x, np.ndarray):
-        x = torch.from_numpy(np.ascontiguousarray(x))
     if not isinstance(x, torch.Tensor):
-        try:
-            x = torch.as_tensor(np.asarray(x, dtype=np.float64))
-        except (TypeError, ValueError):
-            raise ValueError(f"observation {name!r} is not an array of numbers: {x!r}") from None
+        array = np.asarray(x)
+        if array.dtype.kind not in "biuf":
+            raise ValueError(f"observation {name!r} is not an array of numbers "
+                             f"(dtype {array.dtype})")
+        x = torch.from_numpy(np.ascontiguousarray(array))
     if keep_uint8 and x.dtype == torch.uint8:
         return x.to(device)
-    if not (x.is_floating_point() or x.dtype in (torch.int32, torch.int64, torch.uint8)):
-        raise ValueError(f"observation {name!r} has dtype {x.dtype}; expected numbers")
     x = x.to(device=device, dtype=torch.float32)
     if not torch.isfinite(x).all():
         raise ValueError(f"observation {name!r} holds NaN or infinite values")

@@ -42,6 +42,7 @@ from dp_tutorial.policy import (
     PolicyConfig,
     check_compatible,
     frozen_copy,
+    load_weights,
     read_checkpoint,
 )
 from dp_tutorial.runs import FolderInUse, RunFolder, StopRequest, library_versions, progress_bar
@@ -352,7 +353,7 @@ class Trainer:
             raise ValueError(f"--epochs {self.cfg.epochs}: the run has already trained "
                              f"{checkpoint['step'] // self.steps_per_epoch} epochs; ask for "
                              "more to continue it")
-        self.policy.load_state_dict(checkpoint["model"])
+        load_weights(self.policy, checkpoint["model"], Path(self.cfg.out) / CHECKPOINT)
         self.optimizer.load_state_dict(checkpoint["optimizer"])
         self.lr_scheduler.load_state_dict(checkpoint["lr_scheduler"])
         self.ema.load_state_dict(checkpoint["ema"])

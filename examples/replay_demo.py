@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dp_tutorial.dataset import get_data_path, open_pusht_zarr
 from dp_tutorial.env import replay
+from dp_tutorial.store import get_data_path, open_pusht_zarr
 from dp_tutorial.video import write_mp4
 
 

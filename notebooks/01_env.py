@@ -40,7 +40,7 @@ from IPython.display import display
 
 from dp_tutorial import env as pusht
 from dp_tutorial import smoke_mode
-from dp_tutorial.dataset import get_data_path, open_pusht_zarr
+from dp_tutorial.store import get_data_path, open_pusht_zarr
 from dp_tutorial.video import show_video, write_mp4
 
 SMOKE = smoke_mode()

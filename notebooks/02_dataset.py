@@ -29,20 +29,16 @@ import numpy as np
 
 from dp_tutorial import smoke_mode
 from dp_tutorial.dataset import (
-    EXPECTED_LAYOUT,
-    Horizons,
     PushTImageDataset,
     PushTStateDataset,
     create_sample_indices,
     episode_lengths,
-    get_data_path,
-    horizon_timeline,
     make_dataloader,
-    open_pusht_zarr,
-    sample_sequence,
-    unnormalize_data,
     window_frame_indices,
 )
+from dp_tutorial.horizons import Horizons, horizon_timeline
+from dp_tutorial.normalize import unnormalize_data
+from dp_tutorial.store import LAYOUT, get_data_path, open_pusht_zarr
 
 SMOKE = smoke_mode()
 path = get_data_path()  # argument, then $DP_TUTORIAL_DATA, then data/, else download (31 MB)
@@ -58,7 +54,7 @@ print(path)
 
 # %%
 print(root.tree())
-for key, meaning in EXPECTED_LAYOUT.items():
+for key, (_, _, meaning) in LAYOUT.items():
     print(f"{key:18s} {str(root[key].dtype):8s} {str(root[key].shape):18s} {meaning}")
 
 # %% [markdown]
@@ -167,7 +163,15 @@ for ax, row, frames, title in (
     (axes[0], indices[0], first_frames, "first window: padded before"),
     (axes[1], indices[last_of_episode_0], last_frames, "last window: padded after"),
 ):
-    window = sample_sequence(episode_0, T, *row)["action"]
+    # The window's frames, one position at a time: the recorded frames buffer_start..buffer_end
+    # fill positions sample_start..sample_end; before them the first repeats, after them the last.
+    buffer_start, buffer_end, sample_start, sample_end = row
+    window_frames = []
+    for position in range(T):
+        offset = min(max(position - sample_start, 0), buffer_end - buffer_start - 1)
+        window_frames.append(buffer_start + offset)
+    assert window_frames == frames.tolist()  # what window_frame_indices gathers at once
+    window = episode_0["action"][window_frames]
     position = np.arange(T)
     padded = (position < row[2]) | (position >= row[3])
     ax.plot(steps, window[:, 0], "-", color="gray", lw=1)

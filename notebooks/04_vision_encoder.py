@@ -31,12 +31,12 @@ import torch
 from torch import nn
 
 from dp_tutorial import smoke_mode
-from dp_tutorial.dataset import PushTImageDataset, get_data_path, open_pusht_zarr
+from dp_tutorial.dataset import PushTImageDataset
+from dp_tutorial.store import get_data_path, open_pusht_zarr
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
 from dp_tutorial.vision import (
     Crop,
     ImageEncoder,
-    MultiCameraEncoder,
     get_resnet,
     replace_bn_with_gn,
 )
@@ -239,13 +239,11 @@ plt.show()
 # %% [markdown]
 # The pooled features are non-negative (the trunk ends in a ReLU); the two agent
 # coordinates sit at indices 512-513 and 1026-1027. With spatial softmax the same recipe
-# gives `2 x (64 + 2) = 132` numbers (the cell below prints it). Several cameras each get their
-# own encoder, as in the paper, and their features are concatenated:
+# gives `2 x (64 + 2) = 132` numbers (the cell below prints it). With several cameras the paper
+# gives each its own encoder and concatenates their features; Push-T has one.
 
 # %%
 print("spatial softmax, 32 keypoints: global_cond of", obs_horizon * (kp_encoder.out_dim + 2))
-cameras = MultiCameraEncoder(["overhead", "wrist"], pool="spatial_softmax", num_keypoints=32)
-print({name: enc.out_dim for name, enc in cameras.encoders.items()}, "->", cameras.out_dim)
 
 # %% [markdown]
 # ## What we learned

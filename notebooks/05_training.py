@@ -33,7 +33,9 @@ from diffusers import DDPMScheduler
 from diffusers.training_utils import EMAModel
 
 from dp_tutorial import smoke_mode
-from dp_tutorial.dataset import PushTStateDataset, get_data_path, make_dataloader, unnormalize_data
+from dp_tutorial.dataset import PushTStateDataset, make_dataloader
+from dp_tutorial.normalize import unnormalize_data
+from dp_tutorial.store import get_data_path
 from dp_tutorial.policy import DiffusionPolicy
 from dp_tutorial.train import make_config, train
 

@@ -41,7 +41,7 @@ from matplotlib.patches import Patch
 
 from dp_tutorial import smoke_mode
 from dp_tutorial.colab import trained_policy
-from dp_tutorial.dataset import unnormalize_data
+from dp_tutorial.normalize import unnormalize_data
 from dp_tutorial.env import PushTEnv, to_body_frame, to_world_frame
 from dp_tutorial.evaluate import EvalConfig, evaluate
 from dp_tutorial.policy import DiffusionPolicy, as_batch, stack_observations

@@ -121,3 +121,10 @@ def tiny_zip(tmp_path) -> Path:
     write_store(zarr.open_group(store, mode="w"))
     store.close()
     return path
+
+
+def pytest_collection_modifyitems(items):
+    """Notebooks run in the full suite only: ``-m "not slow"`` is the fast lane."""
+    for item in items:
+        if str(item.fspath).endswith(".ipynb"):
+            item.add_marker(pytest.mark.slow)

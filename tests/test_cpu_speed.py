@@ -192,3 +192,65 @@ def test_int8_refuses_other_networks_and_devices():
     transformer = DiffusionPolicy(cfg, low_dim_stats(20))
     with pytest.raises(ValueError, match="network is 'transformer'"):
         to_int8(transformer)
+
+
+# ---------------------------------------------------------------- the compiled training step
+
+
+def test_the_time_major_unet_computes_the_reference_function():
+    from dp_tutorial.cpu_speed import unet_time_major
+
+    torch.manual_seed(0)
+    for sizes in (dict(down_dims=(16, 32, 64)), dict(down_dims=(8, 16), kernel_size=3,
+                                                     n_groups=4)):
+        unet = ConditionalUnet1D(input_dim=2, global_cond_dim=6, diffusion_step_embed_dim=16,
+                                 **sizes)
+        sample, cond = torch.randn(3, 16, 2), torch.randn(3, 6)
+        steps = torch.tensor([0, 40, 99])
+        torch.testing.assert_close(unet_time_major(unet, sample, steps, cond),
+                                   unet(sample, steps, cond), atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_the_compiled_step_trains_as_the_reference_does():
+    """Same batches and noise: the compiled time-major path and the reference path give the
+    same losses and weights to float tolerance, and the state dict keeps its keys."""
+    from diffusers.training_utils import EMAModel
+
+    from dp_tutorial.cpu_speed import speed_up_training
+
+    torch.manual_seed(0)  # two levels, not three: half the graph to compile
+    cfg = PolicyConfig(obs_type="keypoints", down_dims=(8, 16), diffusion_step_embed_dim=16,
+                       n_groups=4)
+    reference = DiffusionPolicy(cfg, low_dim_stats(20)).train()
+    fast = DiffusionPolicy(cfg, low_dim_stats(20)).train()
+    fast.load_state_dict(reference.state_dict())
+    keys = list(fast.state_dict())
+    paths = []
+    for policy, params in ((reference, list(reference.parameters())),
+                           (fast, speed_up_training(fast))):
+        optimizer = torch.optim.AdamW(params, lr=1e-3, fused=True)
+        paths.append((policy, params, optimizer, EMAModel(params, foreach=True)))
+    assert len(paths[1][1]) == 1 and list(fast.state_dict()) == keys  # one flat buffer
+    generator = torch.Generator().manual_seed(1)
+    for _ in range(4):
+        batch = {"obs": torch.rand(8, 2, 20, generator=generator) * 2 - 1,
+                 "action": torch.rand(8, 16, 2, generator=generator) * 2 - 1}
+        noise, t = reference.draw_noise(8, generator)
+        losses = []
+        for policy, params, optimizer, ema in paths:
+            optimizer.zero_grad()
+            loss = policy.compute_loss(batch, noise=noise, t=t)
+            loss.backward()
+            optimizer.step()
+            ema.step(params)
+            losses.append(loss.item())
+        assert losses[1] == pytest.approx(losses[0], rel=1e-5)
+    for name, value in reference.state_dict().items():  # within a fifth of one Adam step
+        torch.testing.assert_close(fast.state_dict()[name], value, atol=2e-4, rtol=1e-3)
+    fast.eval()  # acting takes the reference forward, with the trained weights
+    obs = np.full((1, 2, 20), 100.0, np.float32)
+    torch.testing.assert_close(
+        fast.predict_action(obs, generator=torch.Generator().manual_seed(0))["action"],
+        reference.predict_action(obs, generator=torch.Generator().manual_seed(0))["action"],
+        atol=1e-3, rtol=1e-4)

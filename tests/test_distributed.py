@@ -17,7 +17,8 @@ from dp_tutorial.train import main
 
 REPO = Path(__file__).resolve().parents[1]
 TORCHRUN = shutil.which("torchrun")
-pytestmark = pytest.mark.skipif(TORCHRUN is None, reason="torchrun is not on PATH")
+pytestmark = [pytest.mark.skipif(TORCHRUN is None, reason="torchrun is not on PATH"),
+              pytest.mark.slow]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 

@@ -32,6 +32,7 @@ def demo_replays(pusht_arrays):
     return replays
 
 
+@pytest.mark.slow
 def test_replay_reproduces_recorded_states(pusht_arrays, demo_replays):
     """Recorded actions from the recorded first state give back the recorded states."""
     state = pusht_arrays["state"]
@@ -59,6 +60,7 @@ def test_replay_reproduces_recorded_states(pusht_arrays, demo_replays):
         assert set(np.flatnonzero(errors >= 1.0)) <= {50}
 
 
+@pytest.mark.slow
 def test_demonstrations_end_short_of_success(demo_replays):
     """Replayed to their last action, the demonstrations cover a median 0.90 of the goal: only
     7 of 206 pass the 0.95 that counts as success. A policy that succeeds does better than its

@@ -33,6 +33,7 @@ def policy():
     return DiffusionPolicy(PolicyConfig(obs_type="keypoints", **TINY), stats).eval()
 
 
+@pytest.mark.slow
 def test_metrics_follow_the_protocol_and_files_are_written(policy, tmp_path):
     cfg = EvalConfig(episodes=3, max_steps=20, videos=1)
     metrics = evaluate(policy, cfg, out=tmp_path, progress=False)

@@ -310,3 +310,65 @@ def test_half_given_randomness_and_undivisible_horizons_are_refused(keypoint_pol
         keypoint_policy.compute_loss(batch, noise=torch.zeros(2, 16, 2))
     with pytest.raises(ValueError, match=r"pred_horizon=18 must be divisible by 2\*\*2=4"):
         PolicyConfig(pred_horizon=18)
+
+
+# ---------------------------------------------------------------- checks where data enters
+
+
+@pytest.mark.parametrize(("bad", "message"), [
+    (np.full(20, np.nan), "holds NaN or infinite values"),
+    (np.full(20, np.inf), "holds NaN or infinite values"),
+    (np.zeros(19), r"shape \(1, 2, 19\); expected \(B, 2, 20\)"),
+    ("twenty numbers", "not an array of numbers"),
+    ({"image": np.zeros((3, 96, 96))}, r"need keys \['obs'\]"),
+])
+def test_a_refused_observation_leaves_the_history_as_it_was(keypoint_policy, bad, message):
+    keypoint_policy.reset()
+    frames = [np.full(20, float(i)) for i in range(3)]
+    keypoint_policy.select_action(frames[0])
+    history = [h.copy() for h in keypoint_policy._obs_history]
+    with pytest.raises(ValueError, match=message):
+        keypoint_policy.select_action(bad)
+    assert [h.tolist() for h in keypoint_policy._obs_history] == [h.tolist() for h in history]
+    assert keypoint_policy.select_action(frames[1]).shape == (2,)  # the next good call works
+
+
+def test_non_finite_observations_never_reach_the_network(keypoint_policy):
+    obs = np.random.default_rng(0).uniform(0, 512, (2, 2, 20))
+    obs[1, 0, 3] = np.nan
+    with pytest.raises(ValueError, match="'obs' holds NaN"):
+        keypoint_policy.predict_action(obs)
+
+
+def test_hub_format_round_trip_offline(keypoint_policy, tmp_path):
+    folder = keypoint_policy.save_pretrained(tmp_path / "hub")
+    assert sorted(p.name for p in folder.iterdir()) == ["config.json", "model.safetensors"]
+    meta = json.loads((folder / "config.json").read_text())
+    assert meta["config"]["obs_type"] == "keypoints" and set(meta["stats"]) == {"obs", "action"}
+    again = DiffusionPolicy.from_pretrained(folder)
+    for name, value in keypoint_policy.state_dict().items():
+        torch.testing.assert_close(again.state_dict()[name], value, rtol=0, atol=0)
+    obs = np.full((1, 2, 20), 200.0, np.float32)
+    a = keypoint_policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    b = again.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(a["action"], b["action"])
+    (folder / "config.json").write_text("{}")
+    with pytest.raises(ValueError, match="not of this version's format"):
+        DiffusionPolicy.from_pretrained(folder)
+    with pytest.raises(FileNotFoundError, match="neither a folder nor a reachable Hub"):
+        DiffusionPolicy.from_pretrained(str(tmp_path / "no-such" / "folder"))
+
+
+@pytest.mark.parametrize(("setting", "value"), [("timestep_spacing", "trailing"),
+                                                ("ddim_eta", 1.0), ("init_noise_scale", 0.5)])
+def test_sampling_settings_change_the_plans_but_not_their_shape(keypoint_policy, setting, value):
+    obs = np.full((2, 2, 20), 256.0, np.float32)
+    base = keypoint_policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    other = keypoint_policy.predict_action(obs, generator=torch.Generator().manual_seed(0),
+                                           **{setting: value})
+    assert other["action"].shape == base["action"].shape
+    assert not torch.equal(other["action_pred"], base["action_pred"])
+    with pytest.raises(ValueError):
+        keypoint_policy.predict_action(obs, **{setting: {"timestep_spacing": "middle",
+                                                         "ddim_eta": 2.0,
+                                                         "init_noise_scale": 0.0}[setting]})

@@ -158,6 +158,7 @@ def test_download_of_the_real_zip_then_opens(no_local_data, zarr_zip):
     assert get_data_path(downloader=pytest.fail) == path  # found next time, no second download
 
 
+@pytest.mark.slow
 def test_gdown_is_imported_only_when_downloading():
     code = "import sys, dp_tutorial.dataset, dp_tutorial.store; assert 'gdown' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
@@ -228,6 +229,7 @@ def test_non_finite_values_are_named_by_array_and_frame_before_training(tmp_path
         PushTStateDataset(path, 8, 2, 4, obs_type="keypoints")
 
 
+@pytest.mark.slow
 def test_a_garbage_chunk_prints_one_line_and_no_asyncio_pages(tiny_dir):
     chunk_files(tiny_dir, "data/action")[2].write_bytes(b"\x00garbage" * 50)
     code = ("import sys; from dp_tutorial.dataset import PushTStateDataset\n"

@@ -94,6 +94,7 @@ def test_only_opting_in_code_imports_the_optional_modules():
                    for m in LEAVES + COMPOSING for option in OPTIONAL)  # imported when opted in
 
 
+@pytest.mark.slow
 def test_the_policy_and_the_colab_loader_import_no_dataset_nor_zarr():
     import subprocess
     import sys

@@ -78,6 +78,7 @@ def test_tiny_run_writes_log_curve_and_loadable_checkpoint(tiny):
     assert not torch.equal(ema_w, raw_w)  # the EMA really is a separate set of weights
 
 
+@pytest.mark.slow
 def test_tiny_image_run_trains(tiny):
     history = train(tiny("image", obs="image", epochs=1), progress=False)
     assert history[-1]["train_loss"] > 0
@@ -159,6 +160,7 @@ def _sigint_once(when):
     "after the noise is drawn", "between optimizer.step and the EMA update",
     "during validation", "while plotting", "after the last batch of an epoch",
 ])
+@pytest.mark.slow
 def test_a_real_ctrl_c_at_any_moment_resumes_exactly(synth, monkeypatch, where):
     reference = train(synth("full", epochs=3), progress=False)
     steps_per_epoch = reference[0]["step"]
@@ -186,6 +188,7 @@ def test_a_real_ctrl_c_at_any_moment_resumes_exactly(synth, monkeypatch, where):
     assert [x["epoch"] for x in lines] == [1, 2, 3]  # no epoch twice
 
 
+@pytest.mark.slow
 def test_ctrl_c_right_after_an_epoch_from_the_cli_does_not_repeat_it(synthetic_data, tmp_path):
     """The reported reproduction: SIGINT as soon as the first log line appears, then --resume
     with the same flags trains exactly the epochs asked for, each once."""
@@ -349,6 +352,7 @@ def test_a_full_disk_while_saving_is_one_line_and_keeps_the_previous_checkpoint(
 
 @pytest.mark.parametrize("network", NETWORKS)
 @pytest.mark.parametrize("objective", OBJECTIVES)
+@pytest.mark.slow
 def test_every_network_and_objective_trains_saves_resumes_and_acts(synth, monkeypatch, network,
                                                                    objective):
     choice = {"network": network, "objective": objective}

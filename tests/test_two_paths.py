@@ -70,6 +70,7 @@ def test_mse_regressor_on_one_way_data_goes_around(eval_starts):
     assert (labels == tp.ABOVE).all(), tp.side_shares(labels)
 
 
+@pytest.mark.slow
 def test_diffusion_samples_both_ways_and_rarely_collides(diffusion, eval_starts):
     paths = tp.sample_paths(diffusion, eval_starts, seed=0)
     assert paths.shape == (N_EVAL, 16, 2)
@@ -80,6 +81,7 @@ def test_diffusion_samples_both_ways_and_rarely_collides(diffusion, eval_starts)
     assert shares["collides"] < 0.1, shares
 
 
+@pytest.mark.slow
 def test_same_seed_same_model_same_samples(demos, diffusion, eval_starts):
     few = tp.DiffusionConfig(steps=20, hidden=32, seed=3)
     rng_before = torch.random.get_rng_state()
