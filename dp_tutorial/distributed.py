@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.distributed as dist
 
-from dp_tutorial.policy import DiffusionPolicy, pick_device
+from dp_tutorial.machine import pick_device
+from dp_tutorial.policy import DiffusionPolicy
 
 
 @dataclass
@@ -92,6 +94,16 @@ class Processes:
             return model
         return torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    def failure(self, error: RuntimeError, checkpoint) -> str:
+        """Another process died (gloo/NCCL raised here): say so now, on the main process, while
+        a SIGTERM from torchrun cannot cut it short; return the message."""
+        detail = str(error).splitlines()[0].split("] ", 1)[-1][:120]  # gloo's file:line
+        message = (f"a process of this run failed ({detail}); the last checkpoint "
+                   f"({checkpoint}) is intact")
+        if self.is_main:
+            print(f"error: {message}", file=sys.stderr, flush=True)
+        return message
 
     def close(self) -> None:
         if self.world > 1 and dist.is_initialized():

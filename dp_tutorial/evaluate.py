@@ -29,9 +29,9 @@ import torch
 
 from dp_tutorial.env import DEMO_END_COVERAGE, MAX_EPISODE_STEPS, PushTEnv
 from dp_tutorial.files import CorruptFileError, atomic_write_json
-from dp_tutorial.policy import SAMPLERS, SPACINGS, DiffusionPolicy, pick_device, stack_observations
-from dp_tutorial.runs import FolderInUse, RunFolder, library_versions, progress_bar
-from dp_tutorial.threads import use_idle_cores
+from dp_tutorial.machine import pick_device, use_idle_cores
+from dp_tutorial.policy import SAMPLERS, SPACINGS, DiffusionPolicy, stack_observations
+from dp_tutorial.runs import FolderInUse, HelpFormatter, RunFolder, library_versions, progress_bar
 from dp_tutorial.video import write_gif, write_mp4
 
 PAPER_START_SEED = 100_000  # the paper's 50 test seeds are 100000 .. 100049
@@ -307,7 +307,7 @@ def write_outputs(folder: RunFolder, metrics: dict, frames: dict) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m dp_tutorial.evaluate",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
         description="Evaluate a Diffusion Policy checkpoint on Push-T (the paper's protocol). The "
                     "sampling flags default to the policy's own settings.")
     add = parser.add_argument

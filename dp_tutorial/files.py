@@ -1,16 +1,12 @@
 """Files that must not be lost or misread: atomic writes, marked temporary files and safe
 checkpoint reading (a leaf: imports only torch and the standard library).
 
-A training run or an evaluation writes files that matter (checkpoints, logs, metrics, videos);
-a crash, a Ctrl-C or a full disk must never leave a half-written one where a good one stood.
-Every write here goes to a temporary file beside its target, is flushed to disk, and only then
-renamed over the target (a rename within one folder is atomic). A temporary file's name carries
-this project's mark and its target's name (``.last.pt.<random>.dp-tmp.pt``), so a later run
-removes only the leftovers of its own files, never a file of yours. Results get the permissions
-of a normal ``open()`` (0666 less the umask), not the 0600 of a temporary file.
-
-Reading a checkpoint uses ``torch.load(weights_only=True)``, which never runs code from the
-file, and turns every way a file can be broken into one line naming the file and the problem.
+Each write goes to a temporary file beside its target, is flushed to disk and only then renamed
+over it (atomic within one folder): a crash, a Ctrl-C or a full disk never leaves a half-written
+file. The temporary name carries this project's mark and the target's name
+(``.last.pt.<random>.dp-tmp.pt``), so a later run removes only its own leftovers. Checkpoints
+load with ``weights_only=True`` (running no code from the file); a broken one gets a one-line
+error naming the file and the problem.
 """
 
 from __future__ import annotations
@@ -33,8 +29,7 @@ _TEMP_NAME = re.compile(r"^\.(?P<target>.+)\.[0-9a-f]{12}" + re.escape(TEMP_MARK
 
 
 def _umask() -> int:
-    """The process's umask, read without changing it where Linux tells it; elsewhere by setting
-    and restoring it (the only portable way)."""
+    """The process's umask: read from /proc on Linux, else set and restored (the portable way)."""
     try:
         with open("/proc/self/status") as f:
             return next(int(line.split()[1], 8) for line in f if line.startswith("Umask:"))
@@ -53,9 +48,8 @@ def temp_path_for(path: str | os.PathLike) -> Path:
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path`` for a writer to fill; when the block ends without
-    an error the file is synced and renamed over ``path``. On any failure (an exception,
-    Ctrl-C, a full disk) the temporary file is removed and an existing ``path`` is untouched."""
+    """Yield a temporary path beside ``path`` for a writer to fill, synced and renamed over
+    ``path`` when the block ends without an error; on any failure it is removed instead."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path_for(path)
@@ -90,18 +84,15 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
 
 
 def remove_own_temps(folder: str | os.PathLike, targets: Iterable[str]) -> list[Path]:
-    """Delete the temporary files that a killed writer left in ``folder`` for the files named
-    by ``targets`` (names or glob patterns such as ``episode_*.mp4``); return them. Anything
-    else, a ``.notes.tmp`` of yours included, stays. Call it only while no other process
-    writes there (the run folder's lock sees to that)."""
+    """Delete and return the temporary files a killed writer left in ``folder`` for ``targets``
+    (names or globs such as ``episode_*.mp4``); anything else stays. Call it only while no
+    other process writes there (the run folder's lock sees to that)."""
     folder, patterns = Path(folder), list(targets)
-    removed = []
-    for path in folder.glob(f".*{TEMP_MARK}*") if folder.is_dir() else []:
-        match = _TEMP_NAME.match(path.name)
-        if match and path.is_file() and any(fnmatch.fnmatchcase(match["target"], pattern)
-                                            for pattern in patterns):
-            path.unlink(missing_ok=True)
-            removed.append(path)
+    removed = [path for path in (folder.glob(f".*{TEMP_MARK}*") if folder.is_dir() else [])
+               if (match := _TEMP_NAME.match(path.name)) and path.is_file()
+               and any(fnmatch.fnmatchcase(match["target"], pattern) for pattern in patterns)]
+    for path in removed:
+        path.unlink(missing_ok=True)
     return removed
 
 
@@ -111,8 +102,7 @@ class CorruptFileError(ValueError):
 
 def _describe_unreadable(path: Path, error: Exception) -> str:
     """Why ``torch.load`` failed, in words: never torch's own advice to load unsafely."""
-    size = path.stat().st_size
-    if size == 0:
+    if (size := path.stat().st_size) == 0:
         return "it is empty (0 bytes)"
     with open(path, "rb") as f:
         head = f.read(8)
@@ -128,9 +118,8 @@ def _describe_unreadable(path: Path, error: Exception) -> str:
             return ("it holds Python objects that safe loading (weights_only=True) refuses to "
                     "run; it was not written by this project")
         detail = str(error).splitlines()[0][:120] if str(error) else ""
-        if "weights_only" in detail:  # torch's advice to load unsafely: never pass it on
-            detail = ""
-        return f"torch cannot read it ({type(error).__name__}{': ' if detail else ''}{detail})"
+        keep = detail and "weights_only" not in detail  # torch's advice to load unsafely: drop it
+        return f"torch cannot read it ({type(error).__name__}{': ' + detail if keep else ''})"
     if head[:1] == b"\x80":  # a bare pickle (torch's legacy format or plain pickle)
         return ("it is a plain pickle, not a torch archive; safe loading refuses it (it could "
                 "run code)")
@@ -149,6 +138,5 @@ def safe_torch_load(path: str | os.PathLike, map_location="cpu", what: str = "ch
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:  # every torch/zip/pickle failure: say what is wrong, in one line
-        raise CorruptFileError(
-            f"cannot read {what} {path}: {_describe_unreadable(path, error)}"
-        ) from None
+        reason = _describe_unreadable(path, error)
+        raise CorruptFileError(f"cannot read {what} {path}: {reason}") from None

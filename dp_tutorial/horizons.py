@@ -10,7 +10,7 @@ the window.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 
 @dataclass(frozen=True)
@@ -22,19 +22,16 @@ class Horizons:
     action_horizon: int = 8  # Ta: executed before replanning (paper: 8 for Push-T)
 
     def __post_init__(self):
-        values = {"pred_horizon": self.pred_horizon, "obs_horizon": self.obs_horizon,
-                  "action_horizon": self.action_horizon}
+        values = {field.name: getattr(self, field.name) for field in fields(self)}
         bad = {k: v for k, v in values.items() if isinstance(v, bool) or not isinstance(v, int)
                or v < 1}
         if bad:
             raise ValueError("horizons must be integers >= 1, got "
                              + ", ".join(f"{k}={v!r}" for k, v in bad.items()))
-        if self.obs_horizon - 1 + self.action_horizon > self.pred_horizon:
-            raise ValueError(
-                f"the executed chunk [obs_horizon - 1, obs_horizon - 1 + action_horizon) = "
-                f"[{self.obs_horizon - 1}, {self.obs_horizon - 1 + self.action_horizon}) must fit "
-                f"in pred_horizon={self.pred_horizon}"
-            )
+        if (chunk := self.executed).stop > self.pred_horizon:
+            raise ValueError(f"the executed chunk [obs_horizon - 1, obs_horizon - 1 + "
+                             f"action_horizon) = [{chunk.start}, {chunk.stop}) must fit in "
+                             f"pred_horizon={self.pred_horizon}")
 
     @property
     def executed(self) -> slice:
@@ -58,12 +55,10 @@ def horizon_timeline(horizons: Horizons = Horizons()) -> str:
     executed = range(0, horizons.action_horizon)
     rows = {
         "time step": "".join(f"{t:>3d}" for t in steps),
-        f"observed  (To={horizons.obs_horizon})": "".join(
-            "  o" if t <= 0 else "   " for t in steps
-        ),
+        f"observed  (To={horizons.obs_horizon})": "".join("  o" if t <= 0 else "   "
+                                                          for t in steps),
         f"predicted (T={horizons.pred_horizon})": "  p" * len(steps),
-        f"executed  (Ta={horizons.action_horizon})": "".join(
-            "  a" if t in executed else "   " for t in steps
-        ),
+        f"executed  (Ta={horizons.action_horizon})": "".join("  a" if t in executed else "   "
+                                                             for t in steps),
     }
     return "\n".join(f"{name:17s}{cells}".rstrip() for name, cells in rows.items())

@@ -52,7 +52,8 @@ def check_stats(stats: Mapping, widths: Mapping[str, int]) -> dict[str, dict[str
 
 
 def _low_and_range(stats: Mapping, like: np.ndarray | torch.Tensor):
-    """Stats as ``(low, range)`` in the array type, dtype and device of ``like``.
+    """``(like, low, range)``: ``like`` as numpy unless it is a tensor, and the stats in its array
+    type, dtype and device.
 
     A constant dimension (max == min == v) is taken as the range [v - 1, v + 1]: no division
     by zero, it maps to 0, and any value maps back exactly.
@@ -62,11 +63,12 @@ def _low_and_range(stats: Mapping, like: np.ndarray | torch.Tensor):
         lo, hi = (torch.as_tensor(stats[k], dtype=dtype, device=like.device) for k in MIN_MAX)
         where = torch.where
     else:
+        like = np.asarray(like)
         dtype = like.dtype if np.issubdtype(like.dtype, np.floating) else np.float32
         lo, hi = (as_numpy(stats[k], dtype) for k in MIN_MAX)
         where = np.where
     constant = hi <= lo
-    return where(constant, lo - 1, lo), where(constant, 2, hi - lo)
+    return like, where(constant, lo - 1, lo), where(constant, 2, hi - lo)
 
 
 def normalize_data(x: np.ndarray | torch.Tensor, stats: Mapping) -> np.ndarray | torch.Tensor:
@@ -75,15 +77,11 @@ def normalize_data(x: np.ndarray | torch.Tensor, stats: Mapping) -> np.ndarray |
     Written as ``(x - min) / (max - min)`` so that data inside [min, max] lands inside
     [-1, 1] exactly, float rounding included.
     """
-    if not isinstance(x, torch.Tensor):
-        x = np.asarray(x)
-    lo, span = _low_and_range(stats, x)
+    x, lo, span = _low_and_range(stats, x)
     return (x - lo) / span * 2 - 1
 
 
 def unnormalize_data(x: np.ndarray | torch.Tensor, stats: Mapping) -> np.ndarray | torch.Tensor:
     """Inverse of ``normalize_data``: [-1, 1] back to data units."""
-    if not isinstance(x, torch.Tensor):
-        x = np.asarray(x)
-    lo, span = _low_and_range(stats, x)
+    x, lo, span = _low_and_range(stats, x)
     return (x + 1) / 2 * span + lo

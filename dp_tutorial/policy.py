@@ -2,12 +2,10 @@
 together (Chi et al., 2023, Sec. III: the policy of III-A, its visual encoder III-B, the noise
 schedule III-C and DDIM inference III-D).
 
-Reading order: ``PolicyConfig`` (every size and why), the builders of the three parts the
-policy receives, the checks of raw observations, then ``DiffusionPolicy`` with its jobs:
-``compute_loss`` for training, ``predict_action`` for acting on a batch of observation
-histories, ``reset``/``select_action`` for acting in one environment, and saving and loading
-(``save``/``load`` for training checkpoints, ``save_pretrained``/``from_pretrained`` for the
-Hugging Face Hub's format).
+Reading order: ``PolicyConfig``, the builders of the three parts the policy receives, the checks
+of raw observations, then ``DiffusionPolicy``: ``compute_loss`` (training), ``predict_action``
+(a batch of observation histories), ``reset``/``select_action`` (one environment), ``save``/
+``load`` (training checkpoints) and ``save_pretrained``/``from_pretrained`` (the Hub's format).
 
 Three training objectives share one network and one loop (``objective``):
 - ``"epsilon"`` (the paper): predict the noise ``eps`` in ``x_k = sqrt(abar_k) x_0 +
@@ -127,6 +125,13 @@ class PolicyConfig:
     def horizons(self) -> Horizons:
         return Horizons(self.pred_horizon, self.obs_horizon, self.action_horizon)
 
+    @property
+    def stat_widths(self) -> dict[str, int]:
+        """The normalized quantities of this policy and their widths."""
+        observed = {"agent_pos": 2} if self.obs_type == "image" else {
+            "obs": LOW_DIM_SIZES[self.obs_type]}
+        return {**observed, "action": self.action_dim}
+
     def to_dict(self) -> dict[str, Any]:
         fields = dataclasses.asdict(self)
         return {k: list(v) if isinstance(v, tuple) else v for k, v in fields.items()}
@@ -151,27 +156,6 @@ def check_sampler(sampler: str, objective: str) -> None:
     if sampler not in SAMPLERS[objective]:
         raise ValueError(f"sampler={sampler!r} does not fit a policy trained with "
                          f"objective={objective!r}; its samplers: {SAMPLERS[objective]}")
-
-
-def pick_device(requested: str | None = None) -> torch.device:
-    """``requested`` (checked: it must exist here), else CUDA, then Apple's MPS, then the CPU."""
-    mps = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
-    if not requested:
-        return torch.device("cuda" if torch.cuda.is_available() else "mps" if mps else "cpu")
-    try:
-        device = torch.device(requested)
-    except (RuntimeError, ValueError):
-        raise ValueError(f"device={requested!r} is not a torch device; expected cpu, cuda, "
-                         "cuda:N or mps") from None
-    available = {"cpu": True, "cuda": torch.cuda.is_available(), "mps": mps}
-    if not available.get(device.type, False):
-        raise ValueError(f"device={requested!r} is not available here (torch "
-                         f"{torch.__version__}; CUDA available: {torch.cuda.is_available()}, "
-                         f"MPS available: {mps}); use --device cpu or leave it out")
-    if device.type == "cuda" and device.index is not None \
-            and device.index >= torch.cuda.device_count():
-        raise ValueError(f"device={requested!r}: only {torch.cuda.device_count()} CUDA devices")
-    return device
 
 
 # -----------------------------------------------------------------------------------------------
@@ -277,9 +261,7 @@ class DiffusionPolicy(nn.Module):
                  obs_encoder: nn.Module | None = None, noise_scheduler=None):
         super().__init__()
         self.config = config
-        widths = ({"agent_pos": 2} if config.obs_type == "image"
-                  else {"obs": LOW_DIM_SIZES[config.obs_type]})
-        self.stats = check_stats(stats, {**widths, "action": config.action_dim})
+        self.stats = check_stats(stats, config.stat_widths)
         if obs_encoder is None:
             obs_encoder, feature_dim = build_obs_encoder(config)
         elif noise_net is None:
@@ -398,12 +380,10 @@ class DiffusionPolicy(nn.Module):
         spacing = timestep_spacing or cfg.timestep_spacing
         if spacing not in SPACINGS:
             raise ValueError(f"timestep_spacing={spacing!r}; expected one of {SPACINGS}")
-        if num_inference_steps is not None:
-            steps = num_inference_steps
-        elif sampler == "ddpm" and cfg.sampler != "ddpm":
-            steps = cfg.num_train_timesteps
-        else:
-            steps = cfg.num_inference_steps
+        steps = num_inference_steps
+        if steps is None:  # DDPM, asked for instead of the config's sampler, takes every step
+            steps = cfg.num_train_timesteps if sampler == "ddpm" != cfg.sampler else \
+                cfg.num_inference_steps
         if isinstance(steps, bool) or not isinstance(steps, int) \
                 or not 1 <= steps <= cfg.num_train_timesteps:
             raise ValueError(f"num_inference_steps={steps!r}; expected an int in "
@@ -419,17 +399,11 @@ class DiffusionPolicy(nn.Module):
         return scheduler
 
     @torch.inference_mode()
-    def predict_action(
-        self,
-        obs,
-        num_inference_steps: int | None = None,
-        sampler: str | None = None,
-        generator: torch.Generator | None = None,
-        return_trajectory: bool = False,
-        timestep_spacing: str | None = None,
-        ddim_eta: float | None = None,
-        init_noise_scale: float | None = None,
-    ) -> dict[str, torch.Tensor]:
+    def predict_action(self, obs, num_inference_steps: int | None = None,
+                       sampler: str | None = None, generator: torch.Generator | None = None,
+                       return_trajectory: bool = False, timestep_spacing: str | None = None,
+                       ddim_eta: float | None = None,
+                       init_noise_scale: float | None = None) -> dict[str, torch.Tensor]:
         """Denoise an action sequence for each observation history.
 
         obs: raw env observations stacked over the last ``To`` steps: ``(B, To, 5|20)`` (or
@@ -499,15 +473,14 @@ class DiffusionPolicy(nn.Module):
         """Write one checkpoint atomically: weights (raw, and EMA if given), stats, config and
         whatever training state ``extra`` holds. Only tensors and plain Python values go in, so
         ``torch.load(weights_only=True)`` reads it."""
-        payload = {
-            "format": CHECKPOINT_FORMAT,
-            "config": self.config.to_dict(),
-            "stats": {k: {n: v.tolist() for n, v in s.items()} for k, s in self.stats.items()},
+        return atomic_torch_save({
+            "format": CHECKPOINT_FORMAT, "config": self.config.to_dict(), "stats": self._stats(),
             "model": self.state_dict(),
-            "ema_model": ema_model.state_dict() if ema_model is not None else None,
-            **extra,
-        }
-        return atomic_torch_save(payload, path)
+            "ema_model": ema_model.state_dict() if ema_model is not None else None, **extra,
+        }, path)
+
+    def _stats(self) -> dict:
+        return {k: {n: v.tolist() for n, v in s.items()} for k, s in self.stats.items()}
 
     @classmethod
     def load(cls, path: str | os.PathLike, use_ema: bool = True, map_location="cpu",
@@ -535,7 +508,7 @@ class DiffusionPolicy(nn.Module):
 
         folder = Path(folder)
         meta = {"dp_tutorial_format": CHECKPOINT_FORMAT, "config": self.config.to_dict(),
-                "stats": {k: {n: v.tolist() for n, v in s.items()} for k, s in self.stats.items()}}
+                "stats": self._stats()}
         weights = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
         with atomic_path(folder / "model.safetensors") as tmp:
             save_file(weights, str(tmp))
@@ -599,10 +572,8 @@ def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
                          f"version reads format {CHECKPOINT_FORMAT}: retrain, or use the version "
                          "that wrote it")
     config = PolicyConfig.from_dict(checkpoint["config"], str(path))
-    widths = ({"agent_pos": 2} if config.obs_type == "image"
-              else {"obs": LOW_DIM_SIZES[config.obs_type]})
     try:
-        check_stats(checkpoint["stats"], {**widths, "action": config.action_dim})
+        check_stats(checkpoint["stats"], config.stat_widths)
     except ValueError as error:
         raise ValueError(f"{path}: its statistics do not fit its settings ({error})") from None
     return checkpoint

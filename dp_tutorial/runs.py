@@ -1,17 +1,20 @@
 """Run folders for training and evaluation: one process owns a folder for its life, nothing it
 did not write is touched, nothing half-written carries a final name (run management around the
-loop of Chi et al., 2023, App. A; composing: the ``files`` leaf).
+loop of Chi et al., 2023, App. A; composing: the ``files`` leaf and the policy's checkpoints).
 
 A :class:`RunFolder` opens a folder in one of three modes (a new run, ``overwrite``,
 ``resume``), refuses what would lose data (an existing run without ``--overwrite``, an empty or
 file path, a folder another process holds), takes an exclusive lock that the operating system
 releases when the process ends (even on ``kill -9``), and removes only its own files' temporary
-leftovers. :class:`StopRequest` turns Ctrl-C and SIGTERM into a request the loop acts on.
+leftovers. :class:`StopRequest` turns Ctrl-C and SIGTERM into a request the loop acts on. The
+rest is what a run writes and reads back: its log and loss curve, its training state.
 """
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
+import json
 import os
 import platform
 import signal
@@ -20,7 +23,8 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
-from dp_tutorial.files import remove_own_temps
+from dp_tutorial.files import atomic_write, atomic_write_text, remove_own_temps
+from dp_tutorial.policy import read_checkpoint
 
 try:  # POSIX; elsewhere a folder is not locked (one process per folder is then up to you)
     import fcntl
@@ -164,3 +168,67 @@ def library_versions() -> dict[str, str]:
     return {"dp_tutorial": __version__, "python": platform.python_version(),
             "torch": torch.__version__, "diffusers": diffusers.__version__,
             "numpy": np.__version__, "pymunk": pymunk.version, "zarr": zarr.__version__}
+
+
+# -----------------------------------------------------------------------------------------------
+# What a run writes and reads back.
+
+TRAINING_STATE = ("train_config", "optimizer", "lr_scheduler", "ema", "step", "losses",
+                  "history", "data")
+
+
+def read_training_state(path: Path) -> dict:
+    """A checkpoint that can be resumed: ours, of this format, with a run's state."""
+    checkpoint = read_checkpoint(path)
+    missing = [k for k in TRAINING_STATE if k not in checkpoint]
+    if missing:
+        raise ValueError(f"{path} holds a policy but not a training run's state "
+                         f"({', '.join(missing)} missing): it cannot be resumed")
+    return checkpoint
+
+
+def write_log(history: list[dict], path: Path) -> None:
+    """``log.jsonl``, one line per finished epoch, rewritten whole: it agrees with the
+    checkpoint's history after a crash and a resume, never with a line twice."""
+    atomic_write_text(path, "".join(json.dumps(record) + "\n" for record in history))
+
+
+def plot_losses(history: list[dict], path: Path) -> None:
+    """Loss-curve PNG (and success, when the run evaluates), rewritten with each checkpoint."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 3.5))
+    ax = fig.add_subplot()
+    epochs = [h["epoch"] for h in history]
+    ax.plot(epochs, [h["train_loss"] for h in history], label="train")
+    if any(h.get("val_loss") is not None for h in history):
+        ax.plot(epochs, [h["val_loss"] for h in history], label="validation (EMA)")
+    ax.set(xlabel="epoch", ylabel="loss (MSE)", yscale="log", title="Diffusion Policy training")
+    ax.legend(loc="upper center")
+    rated = [(h["epoch"], h["success_rate"]) for h in history if h.get("success_rate") is not None]
+    if rated:
+        right = ax.twinx()
+        right.plot(*zip(*rated, strict=True), "o-", color="tab:green", label="success (EMA)")
+        right.set(ylabel="success rate", ylim=(0, 1))
+        right.legend(loc="upper right")
+    fig.tight_layout()
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100))
+
+
+def check_same_data(checkpoint: dict, fingerprint: dict, data: str | None) -> None:
+    """Refuse to resume a run on other demonstrations than its own, naming both."""
+    if checkpoint["data"] != fingerprint:
+        before = checkpoint["train_config"].get("data") or "the default store"
+        raise ValueError(f"--data {data or 'the default store'} holds other demonstrations "
+                         f"({fingerprint}) than the run trained on ({before}: "
+                         f"{checkpoint['data']}); resume with that data, or start a new run")
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with each flag's default, where it has one (a flag whose default is "the
+    preset's" or "the policy's own" says so in its help)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)

@@ -2,11 +2,10 @@
 download it, open it and check it before anything learns from it (a leaf: numpy, zarr and the
 ``files`` leaf; gdown only when a download is needed).
 
-The store is the zarr group ``pusht_cchi_v7_replay.zarr`` (a directory, or the same as one
-``.zarr.zip``). Opening it checks what zarr would otherwise read silently as zeros or garbage:
-every array is present with its expected dtype and shape, every chunk exists, a zip's members
-pass their CRCs, the episode ends are a valid partition of the frames; reading an array then
-names the first non-finite value or undecodable chunk it meets.
+The store is the zarr group ``pusht_cchi_v7_replay.zarr`` (a directory, or zipped as
+``.zarr.zip``). Opening it checks what zarr would read silently as zeros or garbage: each array
+present with its dtype and shape, every chunk there, a zip's CRCs, episode ends that partition
+the frames; reading an array names the first non-finite value or undecodable chunk.
 """
 
 from __future__ import annotations
@@ -28,8 +27,7 @@ ZIP_NAME = f"{STORE_NAME}.zip"
 ENV_VAR = "DP_TUTORIAL_DATA"
 GDRIVE_FILE_ID = "1KY1InLurpMvJDRb14L9NlXT_fEsCvVUq"  # the file the reference Colab downloads
 ZIP_SHA256 = "ab34e86bb104fe7e1710eb3cce98cf85312f728cc684df6b01850ff7a8969b21"
-# Each array: its dtype kind ("i" integer, "f" float), its shape after the frame axis (None:
-# any size) and what it holds.
+# Each array: (dtype kind "i" or "f", shape after the frame axis with None for any size, meaning)
 LAYOUT = {
     "meta/episode_ends": ("i", (), "int (E): exclusive end frame of each episode"),
     "data/state": ("f", (5,), "float32 (N, 5): agent x, y, block x, y, block angle (pixels, "
@@ -73,31 +71,23 @@ def gdown_download(file_id: str, destination: Path) -> None:
         raise ConnectionError(f"gdown could not fetch Google Drive file {file_id}")
 
 
-def download_pusht(
-    data_dir: str | os.PathLike = DEFAULT_DATA_DIR,
-    downloader: Downloader | None = None,
-    file_id: str = GDRIVE_FILE_ID,
-    sha256: str = ZIP_SHA256,
-) -> Path:
+def download_pusht(data_dir: str | os.PathLike = DEFAULT_DATA_DIR,
+                   downloader: Downloader | None = None, file_id: str = GDRIVE_FILE_ID,
+                   sha256: str = ZIP_SHA256) -> Path:
     """Download the store zip into ``data_dir``, check its sha256, and only then move it in
     place: an interrupted or corrupt download never leaves a ``.zarr.zip`` a later run loads."""
     data_dir = Path(data_dir)
-    target = data_dir / ZIP_NAME
-    with atomic_path(target) as partial:
+    with atomic_path(data_dir / ZIP_NAME) as partial:
         try:
             (downloader or gdown_download)(file_id, partial)
         except OSError as error:  # ConnectionError included: say what to do instead
-            raise ConnectionError(
-                f"could not download Push-T ({error}). Offline? Put {ZIP_NAME} (sha256 {sha256}) "
-                f"in {data_dir.resolve()}, or point ${ENV_VAR} at a folder holding it."
-            ) from error
-        got = sha256_of(partial)
-        if got != sha256:
-            raise ValueError(
-                f"downloaded {ZIP_NAME} has sha256 {got}, expected {sha256}; nothing was kept. "
-                f"Retry, or put a good copy in {data_dir.resolve()}."
-            )
-    return target
+            raise ConnectionError(f"could not download Push-T ({error}). Offline? Put {ZIP_NAME} "
+                                  f"(sha256 {sha256}) in {data_dir.resolve()}, or point "
+                                  f"${ENV_VAR} at a folder holding it.") from error
+        if (got := sha256_of(partial)) != sha256:
+            raise ValueError(f"downloaded {ZIP_NAME} has sha256 {got}, expected {sha256}; nothing "
+                             f"was kept. Retry, or put a good copy in {data_dir.resolve()}.")
+    return data_dir / ZIP_NAME
 
 
 def _store_in(candidate: Path) -> Path | None:
@@ -105,43 +95,33 @@ def _store_in(candidate: Path) -> Path | None:
     is_zarr_dir = (candidate / ".zgroup").is_file() or (candidate / "zarr.json").is_file()
     if candidate.is_file() or is_zarr_dir:
         return candidate
-    for name in (STORE_NAME, ZIP_NAME):  # prefer the unpacked directory: no zip to inflate
-        if (candidate / name).exists():
-            return candidate / name
-    return None
+    # Prefer the unpacked directory: no zip to inflate.
+    return next((candidate / n for n in (STORE_NAME, ZIP_NAME) if (candidate / n).exists()), None)
 
 
-def get_data_path(
-    path: str | os.PathLike | None = None,
-    download: bool = True,
-    downloader: Downloader | None = None,
-) -> Path:
+def get_data_path(path: str | os.PathLike | None = None, download: bool = True,
+                  downloader: Downloader | None = None) -> Path:
     """Return a local Push-T store: ``path``, then ``$DP_TUTORIAL_DATA``, then ``data/``.
 
-    Each may name the store itself (``pusht_cchi_v7_replay.zarr`` or ``.zarr.zip``) or a folder
-    holding it. A place you named (argument or variable) that holds no store is an error rather
-    than a silent download. With nothing found, the zip is downloaded into ``data/``
+    Each may name the store itself or a folder holding it. A place you named that holds no store
+    is an error, not a silent download. With nothing found, the zip is downloaded into ``data/``
     (``download=False`` raises instead); ``downloader`` replaces gdown, e.g. in tests.
     """
     for source, value in (("path", path), (f"${ENV_VAR}", os.environ.get(ENV_VAR))):
-        if value is not None and str(value) == "":
+        if value is None:
+            continue
+        if str(value) == "":
             raise FileNotFoundError(f"{source} is empty; expected a Push-T store or its folder")
-        if value:
-            found = _store_in(Path(value).expanduser())
-            if found is None:
-                raise FileNotFoundError(
-                    f"{source}={str(value)!r} is neither a zarr store nor a folder holding "
-                    f"{STORE_NAME} or {ZIP_NAME}"
-                )
-            return found
-    found = _store_in(DEFAULT_DATA_DIR)
-    if found is not None:
+        if (found := _store_in(Path(value).expanduser())) is None:
+            raise FileNotFoundError(f"{source}={str(value)!r} is neither a zarr store nor a "
+                                    f"folder holding {STORE_NAME} or {ZIP_NAME}")
+        return found
+    if (found := _store_in(DEFAULT_DATA_DIR)) is not None:
         return found
     if not download:
-        raise FileNotFoundError(
-            f"no Push-T store in {DEFAULT_DATA_DIR.resolve()} and download=False: put {ZIP_NAME} "
-            f"there, or set ${ENV_VAR} to a folder holding it"
-        )
+        raise FileNotFoundError(f"no Push-T store in {DEFAULT_DATA_DIR.resolve()} and "
+                                f"download=False: put {ZIP_NAME} there, or set ${ENV_VAR} to a "
+                                "folder holding it")
     return download_pusht(DEFAULT_DATA_DIR, downloader=downloader)
 
 
@@ -149,21 +129,21 @@ def get_data_path(
 
 
 def _cancel_pending_reads() -> None:
-    """After a failed read, zarr 3 leaves the other chunks' reads pending on its event loop,
-    and at exit asyncio prints a page of "Task was destroyed but it is pending!" for them:
-    cancel them now. (A private zarr API: where it is missing there is nothing to do.)"""
+    """Cancel the reads a failed one leaves pending on zarr 3's event loop (else asyncio prints
+    a page of "Task was destroyed but it is pending!" at exit). A private zarr API."""
     try:
         from zarr.core.sync import _get_loop
-
         loop = _get_loop()
     except Exception:  # another zarr: nothing to clean
         return
 
-    def cancel_all() -> None:
-        for task in asyncio.all_tasks(loop):
+    async def cancel_others():
+        tasks = [task for task in asyncio.all_tasks() if task is not asyncio.current_task()]
+        for task in tasks:
             task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)  # let each finish cancelling
 
-    loop.call_soon_threadsafe(cancel_all)
+    asyncio.run_coroutine_threadsafe(cancel_others(), loop).result(timeout=10)
 
 
 def read_array(array: zarr.Array, where: str, selection=slice(None),
@@ -191,14 +171,8 @@ def read_array(array: zarr.Array, where: str, selection=slice(None),
 
 def check_layout(root: zarr.Group, where: str = "store") -> zarr.Group:
     """Raise ValueError naming every array missing from ``root``, then any of the wrong dtype or
-    shape, any incomplete one, or episode ends that do not partition the frames; return
-    ``root``."""
-    missing = []
-    for key in LAYOUT:
-        try:
-            root[key]
-        except KeyError:
-            missing.append(key)
+    shape, any incomplete one, or episode ends that do not partition the frames; return it."""
+    missing = [key for key in LAYOUT if key not in root]
     if missing:
         raise ValueError(f"{where} lacks {', '.join(missing)}; a Push-T store holds:\n"
                          f"{LAYOUT_TEXT}")
@@ -216,25 +190,21 @@ def check_layout(root: zarr.Group, where: str = "store") -> zarr.Group:
     if len(ends) == 0 or ends[0] <= 0 or (np.diff(ends) <= 0).any():
         raise ValueError(f"{where}: meta/episode_ends must increase strictly from > 0 (one end "
                          f"per episode), got {ends[:10].tolist()}{'...' if len(ends) > 10 else ''}")
-    n_frames = int(ends[-1])
     rows = {key: root[key].shape[0] for key in LAYOUT if key.startswith("data/")}
-    if any(n != n_frames for n in rows.values()):
-        raise ValueError(f"{where}: the last episode ends at frame {n_frames}, but rows are {rows}")
+    if any(n != ends[-1] for n in rows.values()):
+        raise ValueError(f"{where}: the last episode ends at frame {ends[-1]}, but rows are {rows}")
     return check_complete(root, where)
 
 
 def check_complete(root: zarr.Group, where: str = "store",
                    keys: Sequence[str] = tuple(LAYOUT)) -> zarr.Group:
     """Raise ValueError naming every array with missing chunks (zarr would read them as zeros,
-    and a model would train on them silently); return ``root``.
-
-    The arrays checked are those a policy learns from, whose chunks are never all zero in real
-    data (zarr 3 may skip writing an all-zero chunk, as it could for ``n_contacts``)."""
+    silently); return ``root``. Only arrays a policy learns from: their chunks are never all
+    zero in real data (zarr 3 may skip writing an all-zero chunk, as for ``n_contacts``)."""
     incomplete = []
     for key in keys:
         array = root[key]
-        missing = array.nchunks - array.nchunks_initialized
-        if missing:
+        if missing := array.nchunks - array.nchunks_initialized:
             incomplete.append(f"{key} lacks {missing} of its {array.nchunks} chunks")
     if incomplete:
         raise ValueError(f"{where} is incomplete: {'; '.join(incomplete)} (zarr would read them "
@@ -242,41 +212,27 @@ def check_complete(root: zarr.Group, where: str = "store",
     return root
 
 
-def _check_zip(path: Path) -> None:
-    """A zip's own checksums (a CRC per member): cheap, and it catches flipped bits."""
-    try:
-        with zipfile.ZipFile(path) as archive:
-            bad = archive.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError) as error:
-        raise ValueError(f"{path} is not a zarr store: not a readable zip ({error}); download it, "
-                         f"or point at the {STORE_NAME} directory") from None
-    if bad is not None:
-        raise ValueError(f"{path} is damaged: its member {bad!r} fails its CRC check; download "
-                         "it again")
-
-
 def open_pusht_zarr(path: str | os.PathLike) -> zarr.Group:
-    """Open a Push-T store read-only, from a directory store or a ``.zip`` (zarr 2 or 3 format),
-    and check it (``check_layout``; for a zip, every member's CRC too).
-
-    zarr 3 does not open a zip from its path alone, so a zip goes through ``zarr.storage.ZipStore``.
-    """
+    """Open a Push-T store read-only, a directory or a ``.zip`` (zarr 2 or 3 format), and check
+    it (``check_layout``; for a zip, every member's CRC too)."""
     path = Path(path).expanduser()
     if not path.exists():
-        raise FileNotFoundError(
-            f"no Push-T store at {path}; expected a directory {STORE_NAME}/ or a file {ZIP_NAME} "
-            f"(see get_data_path) holding:\n{LAYOUT_TEXT}"
-        )
-    if path.is_file():
-        _check_zip(path)
-    try:
-        if path.is_file():
-            root = zarr.open_group(zarr.storage.ZipStore(str(path), mode="r"), mode="r")
-        else:
-            root = zarr.open_group(str(path), mode="r")
+        raise FileNotFoundError(f"no Push-T store at {path}; expected a directory {STORE_NAME}/ "
+                                f"or a file {ZIP_NAME} (see get_data_path) holding:\n{LAYOUT_TEXT}")
+    if path.is_file():  # a zip's own CRC per member: cheap, and it catches flipped bits
+        try:
+            with zipfile.ZipFile(path) as archive:
+                bad = archive.testzip()
+        except (zipfile.BadZipFile, OSError, EOFError) as error:
+            raise ValueError(f"{path} is not a zarr store: not a readable zip ({error}); download "
+                             f"it, or point at the {STORE_NAME} directory") from None
+        if bad is not None:
+            raise ValueError(f"{path} is damaged: its member {bad!r} fails its CRC check; "
+                             "download it again")
+    try:  # zarr 3 opens a zip only through a ZipStore
+        store = zarr.storage.ZipStore(str(path), mode="r") if path.is_file() else str(path)
+        root = zarr.open_group(store, mode="r")
     except Exception as error:  # zipfile.BadZipFile, GroupNotFoundError, bad metadata, ...
-        raise ValueError(
-            f"{path} is not a zarr store ({type(error).__name__}: {error}); expected a zarr "
-            f"directory or zip holding:\n{LAYOUT_TEXT}"
-        ) from None
+        raise ValueError(f"{path} is not a zarr store ({type(error).__name__}: {error}); "
+                         f"expected a zarr directory or zip holding:\n{LAYOUT_TEXT}") from None
     return check_layout(root, where=str(path))

@@ -1,11 +1,10 @@
 """Rollout videos for the Diffusion Policy tutorial: frames -> H.264 mp4 or GIF, shown inline
 (a leaf: numpy, imageio and the ``files`` leaf; IPython when showing one).
 
-Uses imageio with imageio-ffmpeg's bundled FFmpeg (no system FFmpeg, no scikit-video). The mp4
-is H.264 in yuv420p with even dimensions, which is what browsers, Jupyter and Colab play. A
-video is written to a temporary file and moved into place only once the writer has finished
-and, for an mp4, FFmpeg counts every frame in it: a writer that stopped early (FFmpeg killed by
-a Ctrl-C, a full disk) leaves no truncated video under the final name.
+Uses imageio with imageio-ffmpeg's bundled FFmpeg. The mp4 is H.264 in yuv420p with even sides,
+which browsers, Jupyter and Colab play. A video is moved into place only once its writer has
+finished and, for an mp4, FFmpeg counts every frame in it: a writer stopped early (a Ctrl-C, a
+full disk) leaves no truncated video under the final name.
 """
 
 from __future__ import annotations
@@ -22,35 +21,29 @@ import numpy as np
 from dp_tutorial.files import atomic_path
 
 
-def _check_frames(frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
-    """Validate and stack frames into (T, H, W, 3) uint8."""
-    if isinstance(frames, np.ndarray):
-        stack = frames
-    else:
-        frames = list(frames)
-        if not frames:
-            raise ValueError("frames is empty: expected at least one (H, W, 3) uint8 frame")
-        shapes = {np.shape(f) for f in frames}
-        if len(shapes) != 1:
+def _check_frames(frames: Sequence[np.ndarray] | np.ndarray, fps: float) -> np.ndarray:
+    """Validate and stack frames into (T, H, W, 3) uint8; check ``fps``."""
+    if not isinstance(frames, np.ndarray):
+        frames = [np.asarray(f) for f in frames]
+        if len(shapes := {f.shape for f in frames}) > 1:
             raise ValueError(f"all frames must have one shape, got shapes {sorted(shapes)}")
-        stack = np.stack([np.asarray(f) for f in frames])
-    if stack.ndim != 4 or stack.shape[-1] != 3 or stack.shape[0] == 0:
-        raise ValueError(f"frames must be T >= 1 frames of shape (H, W, 3), got {stack.shape}")
-    if stack.dtype != np.uint8:
-        raise TypeError(f"frames must be uint8 RGB (0..255), got dtype {stack.dtype}")
-    return stack
+        frames = np.stack(frames) if frames else np.empty((0,), np.uint8)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] == 0:
+        raise ValueError(f"frames must be T >= 1 frames of shape (H, W, 3), got {frames.shape}")
+    if frames.dtype != np.uint8:
+        raise TypeError(f"frames must be uint8 RGB (0..255), got dtype {frames.dtype}")
+    if fps <= 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    return frames
 
 
 def write_mp4(frames, path: str | os.PathLike, fps: float = 10) -> Path:
     """Write frames (list or array of (H, W, 3) uint8) as a browser-playable H.264 mp4."""
-    stack = _check_frames(frames)
-    if fps <= 0:
-        raise ValueError(f"fps must be positive, got {fps}")
+    stack = _check_frames(frames, fps)
     # yuv420p halves chroma resolution, so H.264 needs even sides: pad by edge replication.
     pad_h, pad_w = stack.shape[1] % 2, stack.shape[2] % 2
     if pad_h or pad_w:
         stack = np.pad(stack, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
-
     with atomic_path(path) as tmp:
         with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
                                 pixelformat="yuv420p", macro_block_size=1,
@@ -69,31 +62,24 @@ def write_mp4(frames, path: str | os.PathLike, fps: float = 10) -> Path:
 
 def write_gif(frames, path: str | os.PathLike, fps: float = 10) -> Path:
     """Write frames (list or array of (H, W, 3) uint8) as a looping GIF."""
-    stack = _check_frames(frames)
-    if fps <= 0:
-        raise ValueError(f"fps must be positive, got {fps}")
-
+    stack = _check_frames(frames, fps)
     with atomic_path(path) as tmp:
         imageio.mimsave(tmp, list(stack), format="GIF", duration=1.0 / fps, loop=0)
     return Path(path)
 
 
 def show_video(path: str | os.PathLike, width: int = 384):
-    """An IPython display object playing the mp4 (or showing the GIF) at ``path``.
-
-    The file is embedded as base64, so it plays in Colab and in saved notebooks too.
-    """
+    """An IPython display object playing the mp4 (or showing the GIF) at ``path``, embedded as
+    base64 so that it plays in Colab and in saved notebooks too."""
     from IPython.display import HTML
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no video at {path}")
+    if path.suffix.lower() not in (".mp4", ".gif"):
+        raise ValueError(f"show_video plays .mp4 or .gif files, got {path.name!r}")
     data = base64.b64encode(path.read_bytes()).decode("ascii")
     if path.suffix.lower() == ".gif":
         return HTML(f'<img src="data:image/gif;base64,{data}" width="{width}"/>')
-    if path.suffix.lower() != ".mp4":
-        raise ValueError(f"show_video plays .mp4 or .gif files, got {path.name!r}")
-    return HTML(
-        f'<video width="{width}" controls autoplay loop muted playsinline>'
-        f'<source src="data:video/mp4;base64,{data}" type="video/mp4"></video>'
-    )
+    return HTML(f'<video width="{width}" controls autoplay loop muted playsinline>'
+                f'<source src="data:video/mp4;base64,{data}" type="video/mp4"></video>')

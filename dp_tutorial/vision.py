@@ -2,16 +2,14 @@
 trunk with GroupNorm instead of BatchNorm, optional spatial-softmax pooling and a random/centre
 crop (a leaf: torch and torchvision).
 
-Read bottom-up: the torchvision ResNet, the BatchNorm -> GroupNorm swap, spatial softmax
-(soft arg-max keypoints), the crop, then ``ImageEncoder``.
-With ``pool="avg"`` and ``group_norm=True`` the ``backbone`` is exactly the reference Colab's
-``vision_encoder`` (ResNet-18, fc removed, GroupNorm with 16 channels per group), so its
+Read bottom-up: ResNet, BatchNorm -> GroupNorm, spatial softmax, crop, ``ImageEncoder``. With
+``pool="avg"`` and ``group_norm=True`` its ``backbone`` is exactly the reference Colab's
+``vision_encoder`` (ResNet-18, no fc, GroupNorm with 16 channels per group), so the Colab's
 state dict loads into ``ImageEncoder().backbone``.
 
-Images are ``(B, 3, H, W)`` floats in [0, 1]. ImageNet normalization is applied only with
-pretrained weights by default (``imagenet_norm=None``): a pretrained trunk expects the
-statistics it was trained on, while a trunk trained from scratch (the Colab's, and this
-tutorial's default) sees the raw [0, 1] image, so the Colab's checkpoints keep working.
+Images are ``(B, 3, H, W)`` floats in [0, 1]. By default (``imagenet_norm=None``) ImageNet
+normalization is applied only with pretrained weights, which expect it; a trunk trained from
+scratch (the Colab's, and ours) sees the raw image, so the Colab's checkpoints keep working.
 """
 
 from collections.abc import Sequence
@@ -27,12 +25,9 @@ _BATCHNORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
 
 
 def get_resnet(name: str = "resnet18", weights=None) -> nn.Module:
-    """A torchvision ResNet with ``fc`` replaced by identity: ``(B, 3, H, W) -> (B, 512)``
-    for resnet18/34 (2048 for resnet50 and up), through its global average pooling.
-
-    ``weights``: ``None`` (random init, no download) or a torchvision weights name such as
-    ``"IMAGENET1K_V1"`` (downloaded on first use).
-    """
+    """A torchvision ResNet with ``fc`` replaced by identity: ``(B, 3, H, W) -> (B, 512)`` for
+    resnet18/34 (2048 for resnet50 and up). ``weights``: ``None`` (random init) or a torchvision
+    weights name such as ``"IMAGENET1K_V1"`` (downloaded on first use)."""
     if not name.startswith(("resnet", "resnext", "wide_resnet")):
         raise ValueError(f"name must be a torchvision ResNet such as 'resnet18', got {name!r}")
     net = torchvision.models.get_model(name, weights=weights)
@@ -41,45 +36,30 @@ def get_resnet(name: str = "resnet18", weights=None) -> nn.Module:
 
 
 def replace_bn_with_gn(module: nn.Module, features_per_group: int = 16) -> nn.Module:
-    """Replace every BatchNorm in ``module`` by a GroupNorm with ``C // features_per_group``
-    groups; returns the module (changed in place, or the new GroupNorm if it was one).
-
-    Why: BatchNorm's running statistics follow the training weights, not their EMA average
-    used at inference, and depend on the batch; GroupNorm normalizes each sample alone.
-    The new layers start fresh (weight 1, bias 0), so this throws away pretrained statistics.
-    """
+    """Replace every BatchNorm in ``module`` by a fresh GroupNorm with ``C // features_per_group``
+    groups; returns the module (changed in place, or the new GroupNorm if it was one). Why:
+    BatchNorm's running statistics follow the training weights, not the EMA copy used at
+    inference, and depend on the batch; GroupNorm normalizes each sample alone."""
     if features_per_group < 1:
         raise ValueError(f"features_per_group must be >= 1, got {features_per_group}")
 
-    def group_norm(name: str, bn: nn.Module) -> nn.GroupNorm:
-        if bn.num_features % features_per_group:
-            raise ValueError(
-                f"{name or 'module'}: {bn.num_features} channels are not divisible by "
-                f"features_per_group={features_per_group}"
-            )
-        return nn.GroupNorm(bn.num_features // features_per_group, bn.num_features)
+    def swap(m: nn.Module, name: str) -> nn.Module:
+        if not isinstance(m, _BATCHNORMS):
+            for child_name, child in list(m.named_children()):
+                setattr(m, child_name, swap(child, f"{name}.{child_name}".lstrip(".")))
+            return m
+        if m.num_features % features_per_group:
+            raise ValueError(f"{name or 'module'}: {m.num_features} channels are not divisible "
+                             f"by features_per_group={features_per_group}")
+        return nn.GroupNorm(m.num_features // features_per_group, m.num_features)
 
-    if isinstance(module, _BATCHNORMS):
-        return group_norm("", module)
-    for name, parent in list(module.named_modules()):
-        for child_name, child in list(parent.named_children()):
-            if isinstance(child, _BATCHNORMS):
-                setattr(parent, child_name, group_norm(f"{name}.{child_name}".lstrip("."), child))
-    left = [name for name, m in module.named_modules() if isinstance(m, _BATCHNORMS)]
-    if left:  # e.g. a BatchNorm held outside a registered submodule
-        raise RuntimeError(f"BatchNorm layers left after the swap: {left}")
-    return module
+    return swap(module, "")
 
 
 def soft_argmax_2d(features: torch.Tensor) -> torch.Tensor:
-    """Expected image position of each channel: ``(B, K, H, W) -> (B, K, 2)`` as ``(x, y)``.
-
-    Each channel's softmax over its ``H x W`` cells is a probability map; the keypoint is
-    the mean position under it, on a grid like ``np.linspace(-1, 1, W)`` for x (columns,
-    left to right) and ``np.linspace(-1, 1, H)`` for y (rows, top to bottom).
-    """
-    if features.ndim != 4:
-        raise ValueError(f"features must be (B, K, H, W), got {tuple(features.shape)}")
+    """Expected image position of each channel, ``(B, K, H, W) -> (B, K, 2)`` as ``(x, y)``: the
+    mean position under its softmax over the ``H x W`` cells, x on ``linspace(-1, 1, W)`` (columns,
+    left to right), y on ``linspace(-1, 1, H)`` (rows, top to bottom)."""
     height, width = features.shape[-2:]
     xs = torch.linspace(-1.0, 1.0, width, device=features.device, dtype=features.dtype)
     ys = torch.linspace(-1.0, 1.0, height, device=features.device, dtype=features.dtype)
@@ -90,18 +70,15 @@ def soft_argmax_2d(features: torch.Tensor) -> torch.Tensor:
 
 
 class SpatialSoftmax(nn.Module):
-    """Learned keypoints (Levine et al., 2016): a 1x1 convolution makes ``num_keypoints``
-    feature maps and ``soft_argmax_2d`` turns each into one ``(x, y)`` in [-1, 1].
-
-    Unlike average pooling it keeps *where* things are, which is what pushing needs.
-    """
+    """Learned keypoints (Levine et al., 2016): a 1x1 convolution makes ``num_keypoints`` maps,
+    ``soft_argmax_2d`` turns each into one ``(x, y)`` in [-1, 1]. Unlike average pooling it
+    keeps *where* things are, which is what pushing needs."""
 
     def __init__(self, input_shape: Sequence[int], num_keypoints: int):
         super().__init__()
-        if len(input_shape) != 3 or min(input_shape) < 1:
-            raise ValueError(f"input_shape must be (C, H, W), got {tuple(input_shape)}")
-        if num_keypoints < 1:
-            raise ValueError(f"num_keypoints must be >= 1, got {num_keypoints}")
+        if len(input_shape) != 3 or min(input_shape) < 1 or num_keypoints < 1:
+            raise ValueError("need input_shape (C, H, W) and num_keypoints >= 1, got input_shape="
+                             f"{tuple(input_shape)}, num_keypoints={num_keypoints}")
         self.input_shape = tuple(input_shape)
         self.num_keypoints = num_keypoints
         self.keypoint_conv = nn.Conv2d(input_shape[0], num_keypoints, kernel_size=1)
@@ -109,9 +86,8 @@ class SpatialSoftmax(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """``(B, C, H, W) -> (B, num_keypoints, 2)`` keypoints ``(x, y)`` in [-1, 1]."""
         if tuple(features.shape[1:]) != self.input_shape:
-            raise ValueError(
-                f"features must be (B, *{self.input_shape}), got {tuple(features.shape)}"
-            )
+            raise ValueError(f"features must be (B, *{self.input_shape}), got "
+                             f"{tuple(features.shape)}")
         return soft_argmax_2d(self.keypoint_conv(features))  # (B, C, H, W) -> (B, K, 2)
 
 
@@ -130,8 +106,8 @@ def random_crop(images: torch.Tensor, crop_shape: Sequence[int], generator=None)
 
 
 class Crop(nn.Module):
-    """Random crop while training (a small translation augmentation; the paper crops
-    Push-T's 96x96 to 84x84), centre crop in eval mode so inference is deterministic."""
+    """Random crop while training (a small translation augmentation; the paper crops Push-T's
+    96x96 to 84x84), centre crop in eval mode so inference is deterministic."""
 
     def __init__(self, crop_shape: Sequence[int]):
         super().__init__()
@@ -151,14 +127,12 @@ class Crop(nn.Module):
 class ImageEncoder(nn.Module):
     """One camera's images -> one feature vector each: crop, normalize, ResNet, pool.
 
-    ``pool="avg"``: the ResNet's global average pooling (the Colab; 512 features for
-    resnet18). ``pool="spatial_softmax"``: the trunk up to its last feature map, then
-    ``num_keypoints`` learned keypoints, a linear layer and ReLU (2 x ``num_keypoints``
-    features; the paper's encoder). ``out_dim`` is measured by a dry run on ``input_shape``.
-
-    ``crop_shape=(84, 84)`` adds the train/eval crop before the trunk. ``imagenet_norm``:
-    subtract ImageNet's mean and divide by its std first; ``None`` means "only with
-    pretrained ``weights``" (which need ``group_norm=False``).
+    ``pool="avg"``: the ResNet's global average pooling (the Colab; 512 features for resnet18).
+    ``pool="spatial_softmax"``: the trunk's last feature map, ``num_keypoints`` learned
+    keypoints, a linear layer and ReLU (``2 * num_keypoints`` features; the paper's encoder).
+    ``out_dim`` is measured by a dry run on ``input_shape``. ``crop_shape=(84, 84)`` adds the
+    train/eval crop. ``imagenet_norm``: normalize with ImageNet's mean and std first; ``None``
+    means "only with pretrained ``weights``" (which need ``group_norm=False``).
     """
 
     def __init__(
@@ -174,11 +148,8 @@ class ImageEncoder(nn.Module):
     ):
         super().__init__()
         if weights is not None and group_norm:
-            raise ValueError(
-                f"weights={weights!r} with group_norm=True: replacing BatchNorm by GroupNorm "
-                "discards the pretrained normalization and breaks the pretrained features; "
-                "use weights=None (train from scratch) or group_norm=False"
-            )
+            raise ValueError(f"weights={weights!r} with group_norm=True discards the pretrained "
+                             "normalization; use weights=None or group_norm=False")
         if pool not in ("avg", "spatial_softmax"):
             raise ValueError(f"pool must be 'avg' or 'spatial_softmax', got {pool!r}")
         if len(input_shape) != 3 or input_shape[0] != 3:
@@ -190,43 +161,26 @@ class ImageEncoder(nn.Module):
         self.register_buffer("std", torch.tensor(IMAGENET_STD)[:, None, None], persistent=False)
 
         resnet = get_resnet(name, weights)
-        if group_norm:
-            resnet = replace_bn_with_gn(resnet)
-        if pool == "avg":
-            self.backbone = resnet  # ends in avgpool + flatten + identity fc: (B, 512)
-            self.pool = nn.Identity()
-            self.head = nn.Identity()
-        else:
-            # Drop avgpool and fc: the trunk leaves a (B, C, H/32, W/32) feature map.
-            self.backbone = nn.Sequential(*list(resnet.children())[:-2])
-            feature_shape = self._dry_run(self.features).shape[1:]  # (C, h, w)
-            self.pool = SpatialSoftmax(feature_shape, num_keypoints)
-            self.head = nn.Sequential(
-                nn.Flatten(),  # (B, K, 2) -> (B, 2 K)
-                nn.Linear(2 * num_keypoints, 2 * num_keypoints),
-                nn.ReLU(),
-            )
-        self.out_dim = self._dry_run(self.encode).shape[-1]
-
-    @torch.no_grad()
-    def _dry_run(self, fn) -> torch.Tensor:
-        """Run ``fn`` on one blank image in eval mode (no BatchNorm statistics change)."""
-        was_training = self.training
-        self.eval()
-        try:
-            return fn(torch.zeros(1, *self.input_shape))
-        finally:
-            self.train(was_training)
+        resnet = replace_bn_with_gn(resnet) if group_norm else resnet
+        # avg: up to avgpool + flatten, (B, 512); spatial softmax: a (B, C, H/32, W/32) map.
+        self.backbone = resnet if pool == "avg" else nn.Sequential(*list(resnet.children())[:-2])
+        self.pool, self.head = nn.Identity(), nn.Identity()
+        blank, width = torch.zeros(1, *self.input_shape), 2 * num_keypoints
+        self.eval()  # the dry runs on a blank image below change no BatchNorm statistics
+        with torch.no_grad():  # (new parameters still require grad)
+            if pool == "spatial_softmax":
+                self.pool = SpatialSoftmax(self.features(blank).shape[1:], num_keypoints)
+                # Flatten the keypoints, (B, K, 2) -> (B, 2 K), then a ReLU layer as wide.
+                self.head = nn.Sequential(nn.Flatten(), nn.Linear(width, width), nn.ReLU())
+            self.out_dim = self.encode(blank).shape[-1]
+        self.train()
 
     def _check(self, images: torch.Tensor) -> None:
         if not torch.is_floating_point(images):
-            raise TypeError(
-                f"images must be floats in [0, 1] (divide uint8 by 255), got {images.dtype}"
-            )
+            raise TypeError(f"images must be floats in [0, 1] (uint8 / 255), got {images.dtype}")
         if images.ndim < 4 or tuple(images.shape[-3:]) != self.input_shape:
-            raise ValueError(
-                f"images must be (..., *{self.input_shape}), got {tuple(images.shape)}"
-            )
+            raise ValueError(f"images must be (..., *{self.input_shape}), got "
+                             f"{tuple(images.shape)}")
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
         """Crop and normalize, then the trunk: ``(B, 3, H, W)`` -> ``(B, 512)`` for
@@ -234,11 +188,11 @@ class ImageEncoder(nn.Module):
         x = self.crop(images)  # (B, 3, H, W) -> (B, 3, h, w) when cropping
         if self.imagenet_norm:
             x = (x - self.mean) / self.std
-        return self.backbone(x)
+        return self.backbone(x)  # (B, 3, h, w) -> (B, 512) or (B, C, h / 32, w / 32)
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """``(B, 3, H, W) -> (B, out_dim)`` without input checks (used by the dry run)."""
-        return self.head(self.pool(self.features(images)))
+        return self.head(self.pool(self.features(images)))  # (B, ...) -> (B, out_dim)
 
     def keypoints(self, images: torch.Tensor) -> torch.Tensor:
         """Spatial-softmax keypoints ``(B, num_keypoints, 2)``, ``(x, y)`` in [-1, 1] over the
@@ -246,12 +200,11 @@ class ImageEncoder(nn.Module):
         if not isinstance(self.pool, SpatialSoftmax):
             raise ValueError("keypoints need pool='spatial_softmax'")
         self._check(images)
-        return self.pool(self.features(images))
+        return self.pool(self.features(images))  # (B, 3, H, W) -> (B, K, 2)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """``(..., 3, H, W)`` floats in [0, 1] -> ``(..., out_dim)``; leading dims such as
         ``(B, obs_horizon)`` are kept."""
         self._check(images)
-        lead = images.shape[:-3]
         out = self.encode(images.reshape(-1, *self.input_shape))  # (N, 3, H, W) -> (N, out_dim)
-        return out.reshape(*lead, self.out_dim)
+        return out.reshape(*images.shape[:-3], self.out_dim)  # (N, out_dim) -> (..., out_dim)

@@ -14,14 +14,20 @@
 # 6. a training batch: frames with the action sequence the policy must learn drawn over them.
 
 # %%
-# Install dp_tutorial when it is missing (Colab, a fresh kernel): from this checkout if we are in one.
-import importlib.util, pathlib, subprocess, sys
+# Install dp_tutorial when it is missing, and work from the repository's notebooks/ folder so that
+# relative paths (../runs, ../docs) hold. Outside a checkout (Colab's /content) clone it first.
+import importlib.util, os, pathlib, subprocess, sys
 REPO_URL = "https://github.com/dp-tutorial/dp_tutorial"  # as in pyproject.toml [project.urls]
+REPO_URL = os.environ.get("DP_TUTORIAL_REPO", REPO_URL)  # a fork or a local copy instead
+here = pathlib.Path.cwd()
+repo = next((p for p in (here, *here.parents) if (p / "pyproject.toml").exists() and (p / "dp_tutorial" / "__init__.py").exists()), here / "dp_tutorial")
+if not (repo / "pyproject.toml").exists() and subprocess.call(["git", "clone", "-q", "--depth", "1", REPO_URL, str(repo)]) != 0:
+    raise SystemExit(f"could not clone {REPO_URL} into {repo}: check the address (DP_TUTORIAL_REPO may name another copy), or clone the repository yourself and open this notebook from its notebooks/ folder")
+os.chdir(repo / "notebooks")
 if importlib.util.find_spec("dp_tutorial") is None:
-    repo = pathlib.Path.cwd().parent
-    target = ["-e", str(repo)] if (repo / "pyproject.toml").exists() else [f"git+{REPO_URL}"]
-    if subprocess.call([sys.executable, "-m", "pip", "install", "-q", *target]) != 0:
-        raise SystemExit(f"could not install dp_tutorial from {target[-1]}: check the connection, or clone {REPO_URL} and open this notebook from its notebooks/ folder")
+    if subprocess.call([sys.executable, "-m", "pip", "install", "-q", "-e", str(repo)]) != 0:
+        raise SystemExit(f"could not pip install {repo}: pip's message is above")
+    sys.path.insert(0, str(repo))  # this kernel started before the install
 
 # %%
 import matplotlib.pyplot as plt

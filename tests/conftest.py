@@ -2,10 +2,12 @@
 
 Real-data tests find the demonstrations through ``DP_TUTORIAL_DATA`` (a folder holding
 ``pusht_cchi_v7_replay.zarr`` and/or ``pusht_cchi_v7_replay.zarr.zip``, or a store path).
-Unset: those tests skip, saying why. Set but missing: they fail, because CI asked for them.
+Either form is enough: the fixtures build the other in a temp folder. Unset: those tests skip,
+saying why. Set but holding neither form: they fail, because CI asked for them.
 """
 
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -38,21 +40,32 @@ def data_root() -> Path:
 
 
 @pytest.fixture(scope="session")
-def zarr_dir(data_root: Path) -> Path:
-    """The directory form of the store (what pusht.zip unpacks to)."""
+def zarr_dir(data_root: Path, tmp_path_factory) -> Path:
+    """The directory form of the store (what pusht.zip unpacks to); unpacked from the zip into a
+    temp folder when only the zip is there."""
     path = data_root / STORE_NAME
-    if not path.is_dir():
-        pytest.fail(f"expected the directory store {path}")
-    return path
+    if path.is_dir():
+        return path
+    unpacked = tmp_path_factory.mktemp("store_dir") / STORE_NAME
+    with zipfile.ZipFile(data_root / f"{STORE_NAME}.zip") as archive:
+        archive.extractall(unpacked)
+    return unpacked
 
 
 @pytest.fixture(scope="session")
-def zarr_zip(data_root: Path) -> Path:
-    """The zip form of the store (what the Colab downloads)."""
+def zarr_zip(data_root: Path, tmp_path_factory) -> Path:
+    """The zip form of the store (what the Colab downloads); packed from the directory into a
+    temp folder when only the directory is there (its bytes then differ from the published zip)."""
     path = data_root / f"{STORE_NAME}.zip"
-    if not path.is_file():
-        pytest.fail(f"expected the zip store {path}")
-    return path
+    if path.is_file():
+        return path
+    packed = tmp_path_factory.mktemp("store_zip") / f"{STORE_NAME}.zip"
+    source = data_root / STORE_NAME
+    with zipfile.ZipFile(packed, "w", zipfile.ZIP_STORED) as archive:  # zarr's ZipStore layout
+        for file in sorted(source.rglob("*")):
+            if file.is_file():
+                archive.write(file, file.relative_to(source).as_posix())
+    return packed
 
 
 @pytest.fixture(scope="session")

@@ -32,7 +32,7 @@ def write_store(root: zarr.Group, skip=(), chunk=4, lengths=TINY_LENGTHS, image_
     for key, value in tiny_arrays(lengths, image_size).items():
         if key not in skip:
             value = value.astype(np.int64 if key.startswith("meta") else np.float32)
-            root.create_array(key, data=value, chunks=(chunk, *value.shape[1:]))
+            put_array(root, key, value, chunks=(chunk, *value.shape[1:]))
 
 
 def training_store(folder: Path) -> Path:
@@ -67,3 +67,10 @@ def chunk_files(store: Path, key: str) -> list[Path]:
     folder = store / key
     return sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith(".")
                   and p.name not in ("zarr.json", ".zarray", ".zattrs"))
+
+
+def put_array(root, key: str, value: np.ndarray, chunks=None) -> None:
+    """``root[key] = value`` as a zarr array (create, then fill: every zarr 3 release can)."""
+    array = root.create_array(key, shape=value.shape, dtype=value.dtype,
+                              chunks=chunks or value.shape)
+    array[...] = value

@@ -51,3 +51,79 @@ def test_every_notebook_opens_with_the_same_install_cell_and_the_projects_url():
     cell = cells.pop()
     assert f'REPO_URL = "{url}"' in cell  # the URL is the one pyproject.toml names
     assert "raise SystemExit" in cell  # an unreachable repository gets one line, not a traceback
+    assert 'os.chdir(repo / "notebooks")' in cell  # relative paths hold in Colab too
+
+
+def _code_cells_after_install(source: Path, count: int) -> str:
+    cells = [cell.source for cell in jupytext.read(source).cells if cell.cell_type == "code"]
+    start = next(i for i, cell in enumerate(cells) if "Install dp_tutorial" in cell)
+    return "\n\n".join(cells[start:start + 1 + count])
+
+
+def test_install_cell_in_a_checkout_without_the_package_installs_it_and_uses_its_path(
+        monkeypatch):
+    """The branch a fresh kernel takes: pip-install the checkout it sits in, then import it."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    calls = []
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *args: None)
+    monkeypatch.setattr(subprocess, "call", lambda command, *a, **k: calls.append(command) or 0)
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    monkeypatch.chdir(NOTEBOOKS)  # monkeypatch puts the working folder back afterwards
+    exec(_install_cell(SOURCES[0]), {})
+    root = NOTEBOOKS.parent
+    assert calls == [[sys.executable, "-m", "pip", "install", "-q", "-e", str(root)]]
+    assert sys.path[0] == str(root) and Path.cwd() == NOTEBOOKS
+
+
+def _committed_checkout() -> Path:
+    import subprocess
+
+    root = NOTEBOOKS.parent
+    if subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"],
+                      capture_output=True).returncode != 0:
+        pytest.skip("the repository is not a git checkout with a commit: nothing to clone")
+    return root
+
+
+@pytest.mark.slow
+def test_colab_layout_clones_the_repository_and_runs_the_first_cells_there(tmp_path):
+    """Colab: the notebook runs in an empty /content, the package reached only through a URL
+    (here a local one). The install cell clones, moves into the clone's notebooks/, and the
+    notebook's next cell reads ../docs from there."""
+    import os
+    import subprocess
+    import sys
+
+    root = _committed_checkout()
+    content = tmp_path / "content"
+    content.mkdir()
+    code = _code_cells_after_install(NOTEBOOKS / "08_what_matters.py", count=1)
+    env = {**os.environ, "DP_TUTORIAL_REPO": root.as_uri(), "DP_TUTORIAL_SMOKE": "1",
+           "MPLBACKEND": "Agg"}
+    done = subprocess.run([sys.executable, "-c", code + "\nprint('cwd', os.getcwd())"],
+                          cwd=content, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    clone = content / "dp_tutorial"
+    assert (clone / "pyproject.toml").is_file() and (clone / "docs" / "ablations.json").is_file()
+    assert f"cwd {clone / 'notebooks'}" in done.stdout and "variants" in done.stdout
+
+    again = subprocess.run([sys.executable, "-c", code], cwd=content, env=env,
+                           capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr  # a second notebook finds the clone: no new clone
+
+
+def test_install_cell_with_an_unreachable_repository_is_one_line(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "DP_TUTORIAL_REPO": (tmp_path / "nowhere").as_uri(),
+           "GIT_TERMINAL_PROMPT": "0"}
+    done = subprocess.run([sys.executable, "-c", _install_cell(SOURCES[0])], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert f"could not clone {(tmp_path / 'nowhere').as_uri()}" in done.stderr
+    assert not (tmp_path / "dp_tutorial").exists()

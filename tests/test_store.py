@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from synthetic import TINY_LENGTHS, chunk_files, write_store
+from synthetic import TINY_LENGTHS, chunk_files, put_array, write_store
 
 from dp_tutorial import store as S
 from dp_tutorial.dataset import PushTStateDataset
@@ -49,7 +49,7 @@ def test_store_whose_arrays_disagree_on_length_is_refused(tmp_path):
     path = tmp_path / "short.zarr"
     root = zarr.open_group(str(path), mode="w")
     write_store(root, skip=("data/action",))
-    root.create_array("data/action", data=np.zeros((5, 2), np.float32))
+    put_array(root, "data/action", np.zeros((5, 2), np.float32))
     with pytest.raises(ValueError, match="ends at frame 30"):
         open_pusht_zarr(path)
 
@@ -149,6 +149,9 @@ def test_interrupted_download_leaves_nothing_that_loads(no_local_data, interrupt
 
 
 def test_download_of_the_real_zip_then_opens(no_local_data, zarr_zip):
+    if S.sha256_of(zarr_zip) != S.ZIP_SHA256:
+        pytest.skip(f"{zarr_zip} was packed from the directory store, not the published zip")
+
     def copy_real(file_id, destination):
         destination.write_bytes(zarr_zip.read_bytes())
 
@@ -208,7 +211,7 @@ def test_an_array_of_the_wrong_shape_or_dtype_is_named(tmp_path, key, value, mes
     path = tmp_path / "bad.zarr"
     root = zarr.open_group(str(path), mode="w")
     write_store(root, skip=(key,))
-    root.create_array(key, data=value)
+    put_array(root, key, value)
     with pytest.raises(ValueError, match=message) as caught:
         open_pusht_zarr(path)
     assert "a Push-T store holds" in str(caught.value) or "episode_ends" in str(caught.value)
@@ -224,7 +227,7 @@ def test_non_finite_values_are_named_by_array_and_frame_before_training(tmp_path
     write_store(root, skip=(key,))
     value = tiny_arrays()[key].copy()
     value[13] = bad
-    root.create_array(key, data=value, chunks=(4, *value.shape[1:]))
+    put_array(root, key, value, chunks=(4, *value.shape[1:]))
     with pytest.raises(ValueError, match=f"{key} holds {bad} at frame 13"):
         PushTStateDataset(path, 8, 2, 4, obs_type="keypoints")
 

@@ -15,6 +15,7 @@ import pytest
 import torch
 from diffusers.training_utils import EMAModel
 
+from dp_tutorial import runs as runs_mod
 from dp_tutorial import train as train_mod
 from dp_tutorial.policy import NETWORKS, OBJECTIVES, DiffusionPolicy, PolicyConfig
 from dp_tutorial.train import (
@@ -172,7 +173,7 @@ def test_a_real_ctrl_c_at_any_moment_resumes_exactly(synth, monkeypatch, where):
     elif where == "during validation":
         target, name, when = train_mod, "validation_loss", 1
     elif where == "while plotting":
-        target, name, when = train_mod, "plot_losses", 1
+        target, name, when = runs_mod, "plot_losses", 1
     else:
         target, name, when = DiffusionPolicy, "draw_noise", steps_per_epoch
     monkeypatch.setattr(target, name, _sigint_once(when)(getattr(target, name)))

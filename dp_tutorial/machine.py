@@ -1,11 +1,12 @@
-"""How many CPU threads torch should use here: the cores that are idle now (a leaf: torch and
-the standard library).
+"""Where to run: the torch device, and how many CPU threads to use, the cores that are idle now
+(a leaf: torch and the standard library).
 
-torch's default takes every core. Beside another busy process its thread pool then waits on a
-thread that is not running, and a training step or a denoising plan becomes several times slower
-than with one thread fewer (docs/benchmarks.md measures it). So training, evaluation and the
-notebooks ask for the idle cores, measured over a fifth of a second from ``/proc/stat``; where
-that file does not exist (macOS, Windows) they keep torch's choice.
+The device is the one asked for (checked), else CUDA, then Apple's MPS, then the CPU. torch's
+default thread count takes every core; beside another busy process its pool then waits on a
+thread that is not running, and a training step or a denoising plan becomes several times
+slower than with one thread fewer (docs/benchmarks.md measures it). So training, evaluation
+and the notebooks ask for the cores idle over a fifth of a second (``/proc/stat``); where that
+file does not exist (macOS, Windows) they keep torch's choice.
 """
 
 from __future__ import annotations
@@ -69,3 +70,24 @@ def use_idle_cores(requested: int | None = None) -> int:
     threads = choose_threads(requested)
     torch.set_num_threads(threads)
     return threads
+
+
+def pick_device(requested: str | None = None) -> torch.device:
+    """``requested`` (checked: it must exist here), else CUDA, then Apple's MPS, then the CPU."""
+    mps = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
+    if not requested:
+        return torch.device("cuda" if torch.cuda.is_available() else "mps" if mps else "cpu")
+    try:
+        device = torch.device(requested)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"device={requested!r} is not a torch device; expected cpu, cuda, "
+                         "cuda:N or mps") from None
+    available = {"cpu": True, "cuda": torch.cuda.is_available(), "mps": mps}
+    if not available.get(device.type, False):
+        raise ValueError(f"device={requested!r} is not available here (torch "
+                         f"{torch.__version__}; CUDA available: {torch.cuda.is_available()}, "
+                         f"MPS available: {mps}); use --device cpu or leave it out")
+    if device.type == "cuda" and device.index is not None \
+            and device.index >= torch.cuda.device_count():
+        raise ValueError(f"device={requested!r}: only {torch.cuda.device_count()} CUDA devices")
+    return device

@@ -1,0 +1,105 @@
+"""The settings of a Diffusion Policy training run and the three presets (Chi et al., 2023,
+App. A, Table 11 for the paper's optimizer; composing: the policy's config).
+
+``TrainConfig`` holds one run's settings with the reason for each default; ``make_config``
+builds the ``tiny`` (tests, notebooks), ``cpu`` (the best a 2-core CPU trains in 20 minutes)
+and ``paper`` (the Colab's sizes) presets, with any field overridden.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+from dp_tutorial.policy import OBS_TYPES, PolicyConfig
+
+PRESETS = ("tiny", "cpu", "paper")
+
+
+@dataclass
+class TrainConfig:
+    """One training run. Defaults are the paper's optimizer settings (App. A, Table 11)."""
+
+    out: str = "runs/default"  # run folder: checkpoint, log, loss curve
+    obs_type: str = "keypoints"
+    epochs: int = 100
+    batch_size: int = 256  # the global batch: split over the processes of a torchrun
+    lr: float = 1e-4  # the paper's AdamW learning rate for the CNN policy
+    weight_decay: float = 1e-6  # paper (CNN); the transformer's groups use their own
+    betas: tuple[float, float] = (0.95, 0.999)  # paper: a shorter first-moment memory than 0.9
+    warmup_steps: int = 500  # paper: 500 LR warm-up steps, then cosine decay to 0
+    ema_power: float = 0.75  # the official code's EMA warm-up power (use_ema_warmup in diffusers)
+    ema_max_decay: float = 0.9999  # cap of the EMA decay
+    save_every: int = 10  # epochs between checkpoints (also written at the end and on Ctrl-C)
+    seed: int = 0  # fixes data order, noise and init: CPU runs repeat exactly per thread count
+    num_workers: int = 0  # batched fetching is fast enough in-process on 2 cores
+    max_episodes: int | None = None  # None: all 206 demonstrations
+    val_ratio: float = 0.02  # episodes held out for a validation loss (paper: 2%)
+    data: str | None = None  # store path; None: $DP_TUTORIAL_DATA, then data/, then download
+    device: str | None = None  # None: CUDA, then MPS, then CPU
+    threads: int | None = None  # CPU threads; None: the cores idle when the run starts
+    cpu_speed: bool = False  # the compiled time-major UNet step (cpu_speed.speed_up_training)
+    eval_every: int = 0  # epochs between short rollouts of the EMA policy (0: none)
+    eval_episodes: int = 20  # episodes of each of those, on seeds outside the test range
+    preset: str = "custom"
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+    def __post_init__(self):
+        if isinstance(self.policy, dict):
+            self.policy = PolicyConfig.from_dict(self.policy)
+        self.betas = tuple(self.betas)
+        if self.policy.obs_type != self.obs_type:
+            raise ValueError(f"obs_type={self.obs_type!r} but policy.obs_type="
+                             f"{self.policy.obs_type!r}")
+        bad = [f"{name}={getattr(self, name)} (expected >= {low})" for name, low in
+               (("epochs", 1), ("batch_size", 1), ("save_every", 1), ("eval_episodes", 1),
+                ("seed", 0), ("num_workers", 0), ("warmup_steps", 0), ("eval_every", 0))
+               if getattr(self, name) < low]
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            bad.append(f"lr={self.lr} (expected a finite number > 0)")
+        if not 0.0 <= self.val_ratio < 1.0:
+            bad.append(f"val_ratio={self.val_ratio} (expected 0 <= val_ratio < 1)")
+        if self.threads is not None and self.threads < 1:
+            bad.append(f"threads={self.threads} (expected >= 1)")
+        if bad:
+            raise ValueError("; ".join(bad))
+
+    def to_dict(self) -> dict:
+        return {**dataclasses.asdict(self), "betas": list(self.betas),
+                "policy": self.policy.to_dict()}
+
+
+def make_config(preset: str, obs_type: str, out: str, policy: dict | None = None,
+                **overrides) -> TrainConfig:
+    """The three presets. ``policy`` overrides policy fields (e.g. ``{"objective": "flow"}``),
+    ``overrides`` training fields (e.g. ``epochs=5``); both win over the preset."""
+    if preset not in PRESETS or obs_type not in OBS_TYPES:
+        raise ValueError(f"preset={preset!r}, obs_type={obs_type!r}; expected one of {PRESETS} "
+                         f"and one of {OBS_TYPES}")
+    policy = dict(policy or {})
+    image, transformer = obs_type == "image", policy.get("network") == "transformer"
+    if preset == "tiny":  # seconds on a CPU: for tests and notebooks
+        sizes = dict(down_dims=(16, 32, 64), diffusion_step_embed_dim=16, n_layer=2, n_head=2,
+                     n_emb=32, num_inference_steps=4, crop_shape=(84, 84) if image else None)
+        settings = dict(epochs=2, batch_size=16, max_episodes=3, val_ratio=0.34, save_every=1,
+                        warmup_steps=5)
+    elif preset == "cpu":  # the best policy a 2-core CPU trains in 20 minutes (docs/results.md)
+        # A narrow UNet: in a fixed time more optimizer steps beat width, and steps lifted
+        # success more than any other choice (docs/ablations.md); few steps want a larger
+        # learning rate than the paper's 1e-4, tuned for thousands of epochs. DDPM-100:
+        # stochastic sampling beat DDIM here.
+        sizes = dict(down_dims=(32, 64, 128), diffusion_step_embed_dim=64, n_layer=4, n_head=4,
+                     n_emb=128, sampler="ddpm", num_inference_steps=100)
+        settings = dict(epochs=84, batch_size=64, lr=5e-4, save_every=3, cpu_speed=True)
+    else:  # the Colab's sizes (the transformer's: the official low-dim Push-T config)
+        sizes = dict(crop_shape=None)
+        settings = dict(epochs=100, batch_size=64 if image else 256, save_every=10)
+    if transformer:  # the official transformer's optimizer: decay on weights only, 0.1
+        settings.update(weight_decay=0.1, betas=(0.9, 0.95), cpu_speed=False,
+                        warmup_steps=5 if preset == "tiny" else 1000)
+    if policy.get("objective") == "flow" and "sampler" not in policy:
+        sizes.update(sampler="euler", num_inference_steps=10)  # Euler steps of a straight path
+    policy_config = PolicyConfig(obs_type=obs_type, **{**sizes, **policy})
+    return TrainConfig(out=out, obs_type=obs_type, preset=preset, policy=policy_config,
+                       **{**settings, **overrides})
