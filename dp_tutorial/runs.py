@@ -1,18 +1,21 @@
 """Run folders for training and evaluation: one process owns a folder for its life, nothing it
 did not write is touched, nothing half-written carries a final name (run management around the
-loop of Chi et al., 2023, App. A; composing: the ``files`` leaf and the policy's checkpoints).
+loop of Chi et al., 2023, App. A; composing: the ``files`` leaf, the policy's checkpoints and the
+presets' settings).
 
 A :class:`RunFolder` opens a folder in one of three modes (a new run, ``overwrite``,
 ``resume``), refuses what would lose data (an existing run without ``--overwrite``, an empty or
 file path, a folder another process holds), takes an exclusive lock that the operating system
 releases when the process ends (even on ``kill -9``), and removes only its own files' temporary
 leftovers. :class:`StopRequest` turns Ctrl-C and SIGTERM into a request the loop acts on. The
-rest is what a run writes and reads back: its log and loss curve, its training state.
+rest is what a run writes and reads back: its log and loss curve, its training state, and
+what ``--resume`` may change (the checkpoint is the one source of a resumed run's settings).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import os
@@ -24,7 +27,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from dp_tutorial.files import atomic_write, atomic_write_text, remove_own_temps
-from dp_tutorial.policy import read_checkpoint
+from dp_tutorial.policy import PolicyConfig, check_compatible, read_checkpoint
+from dp_tutorial.presets import TrainConfig
 
 try:  # POSIX; elsewhere a folder is not locked (one process per folder is then up to you)
     import fcntl
@@ -213,6 +217,50 @@ def plot_losses(history: list[dict], path: Path) -> None:
         right.legend(loc="upper right")
     fig.tight_layout()
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100))
+
+
+# ---------------------------------------------------------------- resuming
+
+
+def resumed_config(checkpoint: dict, requested: TrainConfig, path: Path) -> TrainConfig:
+    """The run's own config from its checkpoint, with what may change on resume taken from
+    ``requested``; any other difference is refused, naming the flag and the run's value."""
+    check_compatible(checkpoint, requested.policy)  # e.g. --obs image on a keypoints run
+    try:
+        saved = TrainConfig(**{**checkpoint["train_config"], "policy": checkpoint["config"]})
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: its training settings do not load"
+                         f" ({error})") from None
+    wanted = requested.to_dict()
+    differ = [f"{FLAGS.get(k, '--' + k.replace('_', '-'))} {wanted[k]!r} (the run's is {v!r})"
+              for k, v in saved.to_dict().items()
+              if k not in RESUMABLE and k != "policy" and wanted[k] != v]
+    if differ:
+        raise ValueError("--resume continues a run with its own settings; these differ: "
+                         + "; ".join(differ) + ". Drop them, or start a new run in another --out")
+    return dataclasses.replace(saved, **{k: getattr(requested, k) for k in RESUMABLE
+                                         if getattr(requested, k) is not None})
+
+
+# What a resumed run may change; every other setting is the run's own (its data order, noise,
+# optimizer and schedule depend on them).
+RESUMABLE = ("out", "epochs", "data", "device", "num_workers", "save_every", "threads",
+             "eval_every", "eval_episodes")
+FLAGS = {"obs_type": "--obs"}  # where a flag is not the field's name
+
+
+def requested_resume(path: Path, policy: dict, given: dict, preset: str | None) -> TrainConfig:
+    """What ``--resume`` with these flags asks for: the checkpoint's own settings with every
+    given flag applied (:func:`resumed_config` then refuses those that may not change)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint {path} to continue from; start a new "
+                                "run without --resume")
+    saved = read_training_state(path)
+    pcfg = dataclasses.replace(PolicyConfig.from_dict(saved["config"], str(path)), **policy)
+    own = {k: v for k, v in saved["train_config"].items() if k in TrainConfig.__dataclass_fields__}
+    return TrainConfig(**{**own, "out": str(path.parent), "obs_type": pcfg.obs_type,
+                          "policy": pcfg, "preset": preset or own.get("preset", "custom"),
+                          **given})
 
 
 def check_same_data(checkpoint: dict, fingerprint: dict, data: str | None) -> None:

@@ -39,8 +39,6 @@ from dp_tutorial.policy import (
     OBJECTIVES,
     OBS_TYPES,
     DiffusionPolicy,
-    PolicyConfig,
-    check_compatible,
     frozen_copy,
     load_weights,
 )
@@ -96,33 +94,6 @@ def validation_loss(policy: DiffusionPolicy, val_set, batch_size: int, seed: int
                 for rows, batch in zip(batches, make_dataloader(val_set, batches=batches),
                                        strict=True))
     return total / len(val_set)
-
-
-def resumed_config(checkpoint: dict, requested: TrainConfig) -> TrainConfig:
-    """The run's own config from its checkpoint, with what may change on resume taken from
-    ``requested``; any other difference is refused, naming the flag and the run's value."""
-    check_compatible(checkpoint, requested.policy)  # e.g. --obs image on a keypoints run
-    try:
-        saved = TrainConfig(**{**checkpoint["train_config"], "policy": checkpoint["config"]})
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{Path(requested.out) / CHECKPOINT}: its training settings do not load"
-                         f" ({error})") from None
-    wanted = requested.to_dict()
-    differ = [f"{FLAGS.get(k, '--' + k.replace('_', '-'))} {wanted[k]!r} (the run's is {v!r})"
-              for k, v in saved.to_dict().items()
-              if k not in RESUMABLE and k != "policy" and wanted[k] != v]
-    if differ:
-        raise ValueError("--resume continues a run with its own settings; these differ: "
-                         + "; ".join(differ) + ". Drop them, or start a new run in another --out")
-    return dataclasses.replace(saved, **{k: getattr(requested, k) for k in RESUMABLE
-                                         if getattr(requested, k) is not None})
-
-
-# What a resumed run may change; every other setting is the run's own (its data order, noise,
-# optimizer and schedule depend on them).
-RESUMABLE = ("out", "epochs", "data", "device", "num_workers", "save_every", "threads",
-             "eval_every", "eval_episodes")
-FLAGS = {"obs_type": "--obs"}  # where a flag is not the field's name
 
 
 class TrainingDiverged(RuntimeError):
@@ -316,7 +287,7 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False,
             procs.on_main(lambda: stack.enter_context(folder))  # the main process holds it
             checkpoint = runs.read_training_state(folder.marker) if resume else None
             if checkpoint is not None:
-                cfg = resumed_config(checkpoint, cfg)
+                cfg = runs.resumed_config(checkpoint, cfg, folder.marker)
             else:
                 procs.on_main(folder.remove_old)  # an --overwrite, or a run that never saved
             threads = use_idle_cores(cfg.threads) if device.type == "cpu" else None
@@ -388,15 +359,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         policy.pop("obs_type", None)
         return make_config(args.preset or "cpu", args.obs or "keypoints", args.out,
                            policy=policy, **given)
-    path = Path(args.out) / CHECKPOINT
-    if not path.is_file():
-        raise FileNotFoundError(f"--resume: no checkpoint {path} to continue from; start a new "
-                                "run without --resume")
-    saved = runs.read_training_state(path)
-    pcfg = dataclasses.replace(PolicyConfig.from_dict(saved["config"], str(path)), **policy)
-    own = {k: v for k, v in saved["train_config"].items() if k in TrainConfig.__dataclass_fields__}
-    return TrainConfig(**{**own, "out": args.out, "obs_type": pcfg.obs_type, "policy": pcfg,
-                          "preset": args.preset or own.get("preset", "custom"), **given})
+    return runs.requested_resume(Path(args.out) / CHECKPOINT, policy, given, args.preset)
 
 
 def main(argv: list[str] | None = None) -> int:
