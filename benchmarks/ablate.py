@@ -186,8 +186,11 @@ def markdown(results: dict) -> str:
         "epochs, half the preset's budget, unless the row says otherwise); every acting variant "
         f"reuses a trained network. {meta['episodes']} episodes each (seeds "
         f"{START_SEED}-{START_SEED + meta['episodes'] - 1}, legacy resets, 300 steps). With 200 "
-        "episodes a success rate's standard error is about 3.5 points; differences within two "
-        "of them are noise. Training samples/s compare within this table only (same machine, "
+        "episodes a success rate's standard error is about 3.5 points, and the difference of "
+        "two rates has one of about 5; gaps under two of those (about 10 points) are within "
+        "noise. DDIM rows use diffusers' default `leading` spacing (DDIM-10 starts at k = 90, "
+        "DDIM-1 takes only k = 0); `docs/ddim_spacing.json` compares `trailing`. "
+        "Training samples/s compare within this table only (same machine, "
         "same run; other work ran beside it, so take them as rough). The notebook "
         "`notebooks/08_what_matters` draws these rows.",
         "",

@@ -211,9 +211,12 @@ plt.show()
 # The noise prediction is a scaled score,
 # $\varepsilon_\theta(x_k, k, o) \approx -\sqrt{1 - \bar\alpha_k}\,\nabla_{x_k} \log p_k(x_k \mid o)$:
 # the network learns the gradient field of the action distribution given the observation, and
-# each reverse step moves the sample along it, towards likely action sequences. A field can
-# point to two places at once, so both ways survive; at no point is a single "mean" action
-# computed.
+# each reverse step moves the sample along it, towards likely action sequences. The field has
+# one direction at each point, but not the same one everywhere: in some regions it leads
+# towards the paths above the obstacle, in others towards those below. Sampling starts from
+# random noise, so different starting points flow to different ways, and the noise
+# $\sigma_k z$ added at every step keeps the samples spread out on the way. So both ways
+# survive; at no point is a single "mean" action computed.
 
 # %% [markdown]
 # ## 5. Explicit and implicit policies
@@ -233,11 +236,14 @@ plt.show()
 # %% [markdown]
 # ## 6. How Diffusion Policy trains and acts
 #
-# - **Train**: take a demonstrated action sequence of T = 16 actions and the To = 2
-#   observations before it; noise the actions at a random step $k$; train the network to predict
+# - **Train**: take a demonstrated action sequence of T = 16 actions that starts To - 1 = 1
+#   step in the past, with the To = 2 observations at its first two steps (the current one and
+#   the one before it); noise the actions at a random step $k$; train the network to predict
 #   that noise given the noisy actions, $k$ and the observations (the loss of section 4).
-# - **Act**: start from Gaussian noise; denoise it $K$ times, conditioned on the last To
-#   observations; execute the first Ta = 8 actions; observe again and repeat (receding horizon).
+# - **Act**: start from Gaussian noise; denoise it $K$ times, conditioned on the current
+#   observation and the To - 1 before it; the plan's first To - 1 actions belong to past steps,
+#   so execute Ta = 8 actions from index To - 1 = 1 on (the current step's action first);
+#   observe again and repeat (receding horizon).
 #
 # The next notebooks build this for Push-T:
 #

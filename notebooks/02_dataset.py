@@ -112,12 +112,12 @@ horizons = Horizons()  # pred_horizon=16, obs_horizon=2, action_horizon=8
 print(horizon_timeline(horizons))
 
 # %% [markdown]
-# Why does the predicted sequence start at step -1, one step *in the past*? This is the
-# paper's choice, and it comes from how a training window is cut: one contiguous slice of the
-# recording, T frames long, whose first To frames give the observations and whose T actions are
-# what the policy must predict. So the prediction also covers the action taken at the older
-# observation. That action is never executed (the executed chunk is
-# `actions[To - 1 : To - 1 + Ta]`).
+# Why does the predicted sequence start at step -1, one step *in the past*? The paper's text
+# does not say; it is how the authors' reference code and their Colab cut a training window,
+# and this project follows them: one contiguous slice of the recording, T frames long, whose
+# first To frames give the observations and whose T actions are what the policy must predict.
+# So the prediction also covers the action taken at the older observation. That action is
+# never executed (the executed chunk is `actions[To - 1 : To - 1 + Ta]`).
 #
 # Does learning it help, for example by tying the sequence to what the agent just did? The
 # paper does not test it, so it is an open question. This project measures it: the "loss from
@@ -268,9 +268,9 @@ plt.show()
 #   `meta/episode_ends` cuts it into episodes (section 2 prints how many and how long).
 # - A training example is one window of `pred_horizon` frames: the first `obs_horizon` give the
 #   observation, all of them give the actions to predict, so the prediction starts at the oldest
-#   observation, one step in the past, by the paper's choice; `action_horizon` actions are
-#   executed, from the current step on. Whether the past action helps is measured in
-#   `docs/ablations.md`.
+#   observation, one step in the past (the reference code's and the Colab's choice; the
+#   paper's text does not specify it); `action_horizon` actions are executed, from the current
+#   step on. Whether the past action helps is measured in `docs/ablations.md`.
 # - Windows never cross episodes. Padding repeats an episode's first and last frames: the first
 #   frame can be "now", and the last executed chunk ends on the final recorded action, while the
 #   last Ta - 1 frames are never "now" (section 4 prints the window count).

@@ -204,7 +204,7 @@ print(f"difference {total - state_total:,} = (1028 - 10) extra condition inputs 
 # whole difference.
 
 # %% [markdown]
-# ## 5. Why a 1-D convolution over time, and its low-frequency bias
+# ## 5. Why a 1-D convolution over time, and its receptive field
 #
 # An action chunk is a short trajectory: 16 consecutive 2-D commanded positions that should
 # be smooth and consistent. A convolution along time suits it: the same small kernel works at every
@@ -213,7 +213,8 @@ print(f"difference {total - state_total:,} = (1028 - 10) extra condition inputs 
 #
 # Below, on a small UNet (same structure, fewer channels, untrained), the gradient of each
 # output step with respect to each input step, averaged over 16 random sequences: how
-# strongly the prediction at time `t` depends on the noisy action at time `s`.
+# strongly the prediction at time `t` depends on the noisy action at time `s`. This shows the
+# architecture's receptive field at initialization, not what a trained network has learned.
 
 # %%
 small = ConditionalUnet1D(
@@ -230,8 +231,8 @@ by_distance = [(influence.diagonal(d).mean() + influence.diagonal(-d).mean()) / 
 
 relative = torch.stack(by_distance) / by_distance[0]
 print(f"smallest influence of any input step on any output step: {influence.min():.2g} "
-      f"(largest {influence.max():.2g}); at distance 1 / 4 / 15: "
-      f"{relative[1]:.2f} / {relative[4]:.2f} / {relative[15]:.2f} of distance 0")
+      f"(largest {influence.max():.2g}); at distance 1 / 2 / 4 / 15: {relative[1]:.2f} / "
+      f"{relative[2]:.2f} / {relative[4]:.2f} / {relative[15]:.2f} of distance 0")
 
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
 image = axes[0].imshow(influence, cmap="magma")
@@ -244,14 +245,19 @@ plt.tight_layout()
 plt.show()
 
 # %% [markdown]
-# Every output step depends on every input step (the receptive field spans the chunk), and
-# on average most on the steps near it: beyond a few steps the influence fades with distance
-# in time (the printed ratios). Stacks of such shared, local kernels make smooth,
-# low-frequency sequences the easy thing to produce: a good prior for position commands, which
-# change gradually. The paper (Sec. III-A) notes the flip side: when the wanted actions change
-# quickly and sharply in time (e.g. velocity commands), the CNN does worse, which it attributes
-# to the inductive bias of temporal convolutions towards low-frequency signals, and it offers a
-# transformer-based noise network (the time-series diffusion transformer) for such tasks.
+# What the numbers show: no entry of the map is zero, so every output step can depend on
+# every input step (the receptive field spans the whole chunk). The dependence does not simply
+# fall off with distance: over the nearest few steps the ratios stay around 1 or rise above
+# it. The far ratios are smaller, but only a few pairs of steps lie that far apart, and all of
+# them involve the ends of the chunk, where the convolutions see padding; this map cannot tell
+# distance from position there. And since the network is untrained, the map says nothing about
+# which sequences a trained network prefers to produce.
+#
+# The paper (Sec. III-A) makes that second kind of claim, about trained networks: it finds the
+# CNN does worse when the wanted actions change quickly and sharply in time (e.g. velocity
+# commands), which it attributes to the inductive bias of temporal convolutions towards
+# low-frequency signals, and it offers a transformer-based noise network (the time-series
+# diffusion transformer) for such tasks.
 #
 # ## What we learned
 # - The noise network works on `(B, C, T)` sequences: `Conv1dBlock`s keep the length,
@@ -263,5 +269,7 @@ plt.show()
 # - At the reference size the image policy's UNet has 79,947,266 parameters and the state
 #   policy's 65,353,218, most of them at the deepest level; names and shapes match the Colab,
 #   so its published weights load.
-# - Temporal convolutions give smooth action sequences (a low-frequency bias): right for
-#   Push-T's position actions, the reason for the transformer variant elsewhere.
+# - The UNet's receptive field spans the whole chunk: at initialization every output step
+#   depends on every input step, and not simply less on distant ones. The paper attributes a
+#   low-frequency bias to trained temporal convolutions, the reason it offers a transformer
+#   variant for sharply changing actions.

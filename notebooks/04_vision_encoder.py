@@ -8,7 +8,7 @@
 # 1. the ResNet trunk layer by layer, and what removing `fc` and the pooling leaves;
 # 2. why every BatchNorm becomes a GroupNorm when the policy is trained with an EMA of its
 #    weights, and that the result is the reference Colab's 11,176,512-parameter network;
-#    training from scratch this way is a choice, and we say why we make it;
+#    training from scratch this way is the paper's choice, and we say why we follow it;
 # 3. random and centre crops (96 -> 84, as the paper does for image Push-T);
 # 4. spatial-softmax keypoints drawn over a real Push-T frame;
 # 5. the feature vector that becomes the UNet's condition: image features and agent position
@@ -124,15 +124,16 @@ with torch.no_grad():
 # With BatchNorm the features depend on the mode (batch statistics against running ones);
 # with GroupNorm they do not.
 #
-# Training the trunk from scratch with GroupNorm is **this project's choice**, not the only
-# way. The new GroupNorm layers start fresh, which would spoil the features of a trunk
-# pretrained with BatchNorm; so `ImageEncoder` refuses that combination (below) and offers the
-# alternative instead: a pretrained trunk that keeps its BatchNorm
-# (`ImageEncoder(weights="IMAGENET1K_V1", group_norm=False)`). Fine-tuning a pretrained
+# Training the trunk from scratch with GroupNorm is **the paper's choice** (Sec. III-B: a
+# ResNet-18 without pretraining, GroupNorm instead of BatchNorm, spatial softmax instead of
+# average pooling), but not the only way. The new GroupNorm layers start fresh, which would
+# spoil the features of a trunk pretrained with BatchNorm; so `ImageEncoder` refuses that
+# combination (below) and offers the alternative instead: a pretrained trunk that keeps its
+# BatchNorm (`ImageEncoder(weights="IMAGENET1K_V1", group_norm=False)`). Fine-tuning a pretrained
 # encoder, with its BatchNorm or at a lower learning rate, is an option the paper discusses.
-# We train from scratch with GroupNorm because it keeps the reference Colab's setup, so the
-# Colab's published weights load into this encoder, and because it keeps EMA and inference
-# simple: there are no running statistics to track or to get wrong.
+# We follow the paper here because the reference Colab does too, so the Colab's published
+# weights load into this encoder, and because it keeps EMA and inference simple: there are no
+# running statistics to track or to get wrong.
 
 # %%
 try:
@@ -212,7 +213,13 @@ plt.show()
 # `global_cond`. We let an image `DiffusionPolicy` build it, so the agent position is scaled
 # exactly as in training: to [-1, 1] by the dataset's min and max (`.stats`; from the first 4
 # episodes in the fast mode). Its encoder is the Colab's (ResNet-18 + GroupNorm, average
-# pooling, 512 features), untrained here.
+# pooling, 512 features, no crop), untrained here. It is also what the `paper` preset builds
+# for images (`crop_shape=None`): the Colab's encoder, not the paper's spatial-softmax encoder
+# on 84 x 84 crops. For that one, set two policy fields from Python (the command line has no
+# flag for them): `PolicyConfig(obs_type="image", vision_pool="spatial_softmax",
+# crop_shape=(84, 84))`, or for a training run `dp_tutorial.train.make_config("paper", "image",
+# out, policy={"vision_pool": "spatial_softmax", "crop_shape": (84, 84)})`. The Colab's
+# weights do not load into that encoder.
 
 # %%
 stats = PushTImageDataset(path, max_episodes=4 if SMOKE else None).stats
@@ -257,11 +264,13 @@ print("spatial softmax, 32 keypoints: global_cond of", obs_horizon * (kp_encoder
 #   the Colab's 512 features per frame.
 # - BatchNorm is swapped for GroupNorm (16 channels per group) because the policy runs an
 #   EMA copy of its weights; GroupNorm computes the same in training and evaluation.
-# - Training that trunk from scratch is this project's choice (it keeps the Colab's weights
-#   loadable and inference free of running statistics); fine-tuning a pretrained trunk is the
-#   alternative the paper discusses, and the encoder refuses only the mix of the two.
+# - Training that trunk from scratch is the paper's choice, which we follow (it keeps the
+#   Colab's weights loadable and inference free of running statistics); fine-tuning a
+#   pretrained trunk is the alternative the paper discusses, and the encoder refuses only the
+#   mix of the two.
 # - Random 84x84 crops in training and a centre crop in evaluation are an option of the
-#   encoder.
+#   encoder; the paper uses them with spatial softmax, the Colab (and the `paper` preset)
+#   uses neither.
 # - Spatial softmax turns each learned map into an `(x, y)` keypoint; untrained, they sit in
 #   the middle; trained end to end they come to track what the actions depend on (not shown
 #   here: this tutorial trains on keypoint observations).

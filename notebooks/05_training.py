@@ -78,13 +78,17 @@ plt.show()
 # %% [markdown]
 # ## 2. The noise schedule
 #
-# $\sqrt{\bar\alpha_k}$ says how much of the clean sequence survives at step $k$ (the paper
-# discusses the schedule in Sec. III-C). Sampling starts from pure noise, so the last training
-# step must be pure noise too. With only 100 steps, diffusers' linear schedule (designed for
-# 1,000) never gets there: the cell below prints its signal scale at the last step, about 0.6,
-# so a sampler starting from $\mathcal N(0, I)$ would start from inputs the network never saw.
-# The squared-cosine schedule (`squaredcos_cap_v2`, Nichol & Dhariwal 2021) that Diffusion
-# Policy uses ends at almost no signal and removes it gradually on the way.
+# $\sqrt{\bar\alpha_k}$ says how much of the clean sequence survives at step $k$. Diffusion
+# Policy uses the squared-cosine schedule (`squaredcos_cap_v2`) of iDDPM (Nichol & Dhariwal
+# 2021). The paper (Sec. III-C) relates the noise schedule to how much of the action signal's
+# high- and low-frequency content the policy captures, and reports that this schedule worked
+# best in its experiments.
+#
+# The plot below shows one more difference between the two schedules. Sampling starts from
+# pure noise, so ideally the last training step is pure noise too. With only 100 steps,
+# diffusers' linear schedule (designed for 1,000) never gets there: the cell prints its signal
+# scale at the last step, about 0.6, so a sampler starting from $\mathcal N(0, I)$ would start
+# from inputs the network never saw. The cosine schedule ends at almost no signal.
 
 # %%
 linear = DDPMScheduler(num_train_timesteps=100, beta_schedule="linear")
@@ -171,13 +175,23 @@ print("files of the run:", sorted(p.name for p in out.iterdir()))
 # The raw weights jump around with every noisy minibatch; their exponential moving average is a
 # smoother policy (the paper evaluates the EMA weights, as do we; `docs/ablations.md` measures
 # raw against EMA). Diffusers' `EMAModel` warms the decay up so that the random initial weights
-# are forgotten quickly: with `use_ema_warmup=True` and `power=0.75` (the paper's setting) the
-# decay at step $s$ is $1 - (1 + s)^{-0.75}$. The reference Colab passes `power=0.75` without
-# `use_ema_warmup=True`, and current diffusers then ignores `power` and uses its other warm-up,
-# $(1 + s) / (10 + s)$. Both rise towards the cap 0.9999; they differ in shape. Early on the
-# Colab's averages over fewer steps (it weights new weights more), and from about 6,500 steps on
-# over more. The cell prints the crossing and each one's averaging window, $1 / (1 - \text{decay})$
-# steps, after 15,000 steps (the order of a `cpu`-preset run).
+# are forgotten quickly: with `use_ema_warmup=True` and `power=0.75` (the official code's
+# setting, not given in the paper) each optimizer step updates every weight $w$ as
+#
+# $$\text{decay}_s = \min\!\left(d_{\max},\ 1 - (1 + s)^{-0.75}\right), \qquad
+#   w_{\text{EMA}} \leftarrow \text{decay}_s\, w_{\text{EMA}} + (1 - \text{decay}_s)\, w,$$
+#
+# with $d_{\max}$ = 0.9999 and $s$ the number of optimizer steps before this one. Exactly,
+# `EMAModel.get_decay` computes $1 - (1 + s / \gamma)^{-0.75}$ with `inv_gamma` $\gamma$ = 1,
+# from $s$ = `optimization_step - update_after_step - 1` (`update_after_step` = 0 here), and
+# clamps it to [`min_decay`, `decay`] = [0, 0.9999].
+#
+# The reference Colab passes `power=0.75` without `use_ema_warmup=True`, and current diffusers
+# then ignores `power` and uses its other warm-up, $(1 + s) / (10 + s)$. Both rise towards the
+# cap 0.9999; they differ in shape. Early on the Colab's averages over fewer steps (it weights
+# new weights more), and from about 6,500 steps on over more. The cell prints the crossing and
+# each one's averaging window, $1 / (1 - \text{decay})$ steps, after 15,000 steps (the order of
+# a `cpu`-preset run).
 
 # %%
 params = [torch.nn.Parameter(torch.zeros(1))]
@@ -203,8 +217,9 @@ print(f"the Colab's decay exceeds ours from step {crossing:,} on")
 #
 # - Training is regression: noise a clean demonstrated action sequence to a random step and
 #   predict that noise; the forward process needs no network and no iteration.
-# - The noise schedule must end at pure noise, where sampling starts: with 100 steps the cosine
-#   schedule does (signal scale about 0.0005), a linear one does not (about 0.6).
+# - The squared-cosine schedule is the paper's empirical pick. It also ends at almost pure
+#   noise, where sampling starts: with 100 steps the cosine schedule does (signal scale about
+#   0.0005), a linear one does not (about 0.6).
 # - One training step is a few lines: encode, draw noise and steps, noise the actions, predict,
 #   mean squared error; `compute_loss` is exactly that. The loss starts near 1 (the noise
 #   variance) and falls as the network learns the data.

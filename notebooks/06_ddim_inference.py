@@ -169,8 +169,12 @@ for sampler, k in settings:
 
 # %% [markdown]
 # Time grows with the number of network calls. Fewer calls are not free, though: on this
-# small, briefly trained network DDIM's deterministic jumps succeed far less often than DDPM's
-# 100 noisy steps (notebook 08 has the measurement, read here from `docs/ablations.json`). For
+# small, briefly trained network DDIM's deterministic jumps succeed less often than DDPM's
+# 100 noisy steps (notebook 08 has the measurement, read here from `docs/ablations.json`).
+# Which steps DDIM takes matters too: diffusers' default spacing, `leading`, makes DDIM-10 visit
+# k = 90, 80, ..., 0, so it starts from a sample it treats as partly clean, and DDIM-1 takes only
+# k = 0; `timestep_spacing="trailing"` counts down from the last step instead (99, 89, ..., 9).
+# Notebook 08 prints both and a paired measurement of the two. For
 # latency on small CPUs there is also an optional int8 copy of the network
 # (`dp_tutorial.cpu_speed.to_int8`); `docs/benchmarks.md` has the figures.
 

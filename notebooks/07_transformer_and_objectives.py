@@ -14,7 +14,9 @@
 #
 # Each is a switch of the same policy and the same command line:
 # `python -m dp_tutorial.train --net transformer --objective flow ...`. Which one works better is
-# measured in notebook 08.
+# measured in notebook 08. For a new task the paper advises starting with the CNN (UNet): the
+# transformer can do better on complex tasks or when actions change quickly, but it is more
+# sensitive to its hyperparameters and needs more tuning (Sec. III-A and V).
 
 # %%
 # Install dp_tutorial when it is missing, and work from the repository's notebooks/ folder so that
@@ -141,8 +143,13 @@ for objective, ablation_run in (("epsilon", "baseline"), ("sample", "sample"), (
 # The observation is the paper's first test episode; every policy starts from the same Gaussian
 # noise (the same generator seed) and runs 10 steps of its sampler (DDIM for `epsilon` and
 # `sample`, Euler for `flow`). Each panel draws the intermediate plans from light to dark, on the
-# same workspace axes. The flow policy's steps move along nearly straight lines, as its training
-# path is straight; the diffusion samplers take a curved route through their noise schedule.
+# same workspace axes. Flow's training path is straight, so its sampler should move each action
+# point along a nearly straight line; how straight is hard to judge from whole plans drawn on top
+# of each other, so the cell also measures it: for each of the 16 action points, the distance
+# from its start to its end (the chord) divided by the length of the path it takes through the
+# 10 steps, averaged over the points (1 = a straight line). On well-trained networks all three
+# are close to straight, and flow's is the straightest by a small margin; the short runs here
+# may order them differently.
 
 # %%
 env = PushTEnv(obs_type="keypoints", legacy=True)
@@ -156,6 +163,10 @@ for ax, (objective, policy) in zip(axes, policies.items(), strict=True):
                                  generator=torch.Generator().manual_seed(0),
                                  return_trajectory=True)
     trajectory = plan["trajectory"][:, 0].numpy()  # (11, T, 2) in pixels
+    path = plan["trajectory"][:, 0].diff(dim=0).norm(dim=-1).sum(dim=0)  # (T,) path lengths
+    chord = (plan["trajectory"][-1, 0] - plan["trajectory"][0, 0]).norm(dim=-1)  # (T,)
+    print(f"{objective:>8}: chord / path length, averaged over the plan: "
+          f"{(chord / path).mean().item():.3f}")
     ax.imshow(frame, extent=(0, 512, 512, 0))
     for i, step in enumerate(trajectory):
         shade = plt.cm.Reds(0.25 + 0.75 * i / (len(trajectory) - 1))
@@ -176,4 +187,7 @@ plt.show()
 # - The objective is what the network regresses: the noise, the clean actions, or the velocity
 #   of a straight path; the policy, the loop and the command line stay the same.
 # - Flow matching's sampler is Euler integration along that velocity; the diffusion objectives
-#   use DDPM or DDIM. Notebook 08 measures which choices help on Push-T.
+#   use DDPM or DDIM. Measured per action point on trained networks, all three move their
+#   samples along nearly straight paths, flow's the straightest by a mild margin.
+# - The paper advises starting with the UNet; the transformer is more sensitive to its
+#   hyperparameters. Notebook 08 measures which choices help on Push-T.

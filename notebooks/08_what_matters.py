@@ -74,8 +74,10 @@ def bars(ax, names, labels, title):
 # ## How to read these numbers
 #
 # With 200 episodes a success rate $p$ has a standard error $\sqrt{p(1-p)/200}$, about 3.5
-# points near 50%. Two variants differ beyond noise when the gap is at least about two standard
-# errors of the difference (about 5 points). A second, larger uncertainty is not in these error
+# points near 50%. The difference of two such rates has a standard error of about
+# $\sqrt{2} \times 3.5 \approx 5$ points, and we call a gap beyond noise only when it exceeds two
+# of those, about 10 points (what `compare_success` prints as its verdict). A gap of one to two
+# standard errors is a lead worth a second run, not a finding. A second, larger uncertainty is not in these error
 # bars: each variant is *one* training run. Training the same preset with another seed moves
 # its success by several points (the `cpu` preset's three seeds are at the end of this
 # notebook), so a single-run difference of a few points is a lead, not a result.
@@ -117,25 +119,26 @@ for name in ("baseline", "transformer"):
 
 # %% [markdown]
 # **Answer.** At this budget the transformer is far behind: a few percent of successes against
-# about half. It is not broken but slow to learn: its training loss at the end is more than twice
-# the UNet's with the same number of parameters, and each step costs about twice as long on a
-# CPU. The paper also finds the transformer more sensitive to its hyperparameters and recommends
+# about half. Why is not settled here: its training loss at the end is more than twice the
+# UNet's with the same number of parameters, and each step costs about twice as long on a CPU,
+# but whether it learns slowly or is set up badly for so few steps was not measured. The paper also finds the transformer more sensitive to its hyperparameters and recommends
 # starting with the CNN; it trained for thousands of epochs, this for 42. **How sure:** the gap
 # is many standard errors; whether a tuned or much longer-trained transformer catches up is not
 # measured here.
 #
 # ## 3. Should the loss cover the past action?
 #
-# A training window starts one step in the past (`obs_horizon - 1 = 1`), so the paper's loss
-# also asks the network for the action already taken at the older observation, which is never
+# A training window starts one step in the past (`obs_horizon - 1 = 1`), so the reference
+# code's loss also asks the network for the action already taken at the older observation, which is never
 # executed. The variant leaves that step out of the loss.
 
 # %%
 print(versus("loss_from_current"))
 
 # %% [markdown]
-# **Answer.** Keeping the past action in the loss, as the paper does, helped: leaving it out lost
-# about 10 points, about two standard errors, and made the actions rougher (section 7). A
+# **Answer.** Keeping the past action in the loss, as the reference code and the Colab do (the
+# paper's text does not discuss it), helped: leaving it out lost about two standard errors of
+# the difference, at the edge of noise, and made the actions rougher (section 7). A
 # plausible reason: the past action ties each plan to what the robot has just done, so
 # consecutive plans agree. **How sure:** a lead from one training run, just past the noise.
 #
@@ -187,11 +190,45 @@ for _, name in sorted(ddim) + sorted(euler):
 # %% [markdown]
 # **Answer.** For the noise-predicting network, DDPM with all 100 steps is best. Deterministic DDIM
 # loses a lot at 10 steps and does not catch up even at 100: on this briefly trained network the
-# fresh noise DDPM adds at each step helps it recover from its own errors. For flow, 10 to 20
-# Euler steps are best and match DDPM-100; one step fails and, oddly, 100 steps are worse than
-# 20. Latency grows with the steps: flow's 10 steps are about 10x faster than DDPM's 100.
+# fresh noise DDPM adds at each step may help it recover from its own errors. For flow, 10 to 20
+# Euler steps match DDPM-100; one step fails; 100 steps scored below 20, within noise. Latency
+# grows with the steps: flow's 10 steps are about 10x faster than DDPM's 100.
 # **How sure:** the DDPM-vs-DDIM-10 gap is several standard errors; neighbouring step counts
 # are within noise of each other.
+#
+# **Which steps DDIM takes.** A DDIM row above is not only "fewer steps": diffusers picks the
+# steps by a *spacing*, and its default, `leading`, counts up from 0: DDIM-10 visits
+# k = 90, 80, ..., 0 and never starts from pure noise, and DDIM-1 evaluates only k = 0 (a
+# network asked to denoise what it believes is already clean), so the table's DDIM-1 row is not
+# a test of one step. `trailing` counts down from the last step, 99, 89, ..., 9, and starts
+# from pure noise. The cell prints both and the signal each first step assumes is left, then a
+# paired measurement on one 84-epoch network (the same network, test episodes and noise for
+# every row). On it the two spacings succeed within noise of each other at every step count,
+# one step fails with either, and DDIM needs about 20 steps to come near DDPM-100: the
+# spacing explains DDIM-1's row, not DDIM-10's loss.
+
+# %%
+import numpy as np
+
+from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
+
+pixels = {n: {"min": np.zeros(n, np.float32), "max": np.full(n, 512.0, np.float32)} for n in (20, 2)}
+probe = DiffusionPolicy(PolicyConfig(obs_type="keypoints"),  # the samplers ignore the statistics
+                        {"obs": pixels[20], "action": pixels[2]})
+for spacing in ("leading", "trailing"):
+    for k in (1, 5, 10):
+        scheduler = probe.make_sampler(k, "ddim", spacing)
+        first = int(scheduler.timesteps[0])
+        left = float(scheduler.alphas_cumprod[first].sqrt())
+        print(f"{spacing:>8} DDIM-{k:<2} steps {scheduler.timesteps.tolist()}; first step "
+              f"assumes signal x {left:.2f}")
+spacing_file = ROOT / "docs" / "ddim_spacing.json"
+if spacing_file.exists():
+    spacing_runs = json.loads(spacing_file.read_text())
+    print(f"\n{spacing_runs['network']}, {spacing_runs['episodes']} test episodes each:")
+    for row in spacing_runs["rows"]:
+        print(f"  {row['sampler']:>4}-{row['steps']:<3} {row['spacing'] or '':>8}: "
+              f"success {100 * row['success_rate']:5.1f}%, score {row['score']:.3f}")
 #
 # ## 6. How many actions per plan?
 
