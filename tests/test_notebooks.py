@@ -127,3 +127,30 @@ def test_install_cell_with_an_unreachable_repository_is_one_line(tmp_path):
     assert done.returncode == 1 and "Traceback" not in done.stderr
     assert f"could not clone {(tmp_path / 'nowhere').as_uri()}" in done.stderr
     assert not (tmp_path / "dp_tutorial").exists()
+
+
+def _measured_values(value):
+    """Every float in a committed results file."""
+    if isinstance(value, float):
+        yield value
+    elif isinstance(value, dict | list):
+        for item in value.values() if isinstance(value, dict) else value:
+            yield from _measured_values(item)
+
+
+def test_prose_does_not_hard_code_a_measured_number_the_cells_print():
+    """Notebooks print measured results from docs/*.json; the prose around them must not copy
+    those numbers (they would go stale when the results are re-measured)."""
+    import json
+    import re
+
+    printed = set()
+    for results in (NOTEBOOKS.parent / "docs").glob("*.json"):
+        for value in _measured_values(json.loads(results.read_text())):
+            if 0 < value < 1:  # rates and scores, as the cells format them
+                printed.update({f"{100 * value:.1f}%", f"{value:.3f}"})
+    assert printed, "no measured results found in docs/*.json"
+    copied = [(source.name, token) for source in SOURCES
+              for cell in jupytext.read(source).cells if cell.cell_type == "markdown"
+              for token in re.findall(r"\d+\.\d+%?", cell.source) if token in printed]
+    assert not copied, f"prose repeats printed measurements: {copied}"
