@@ -310,10 +310,12 @@ for name in names:
 # errors from one training run; the direction agrees for both objectives.
 #
 # The preset is then confirmed the way `docs/results.md` reports results: three training
-# seeds, 200 episodes each; below it, the same three seeds trained with flow matching.
+# seeds, 200 episodes each; then the same three seeds trained eagerly (before the compiled
+# training step) and with flow matching.
 
 # %%
-for name in ("cpu_preset.json", "cpu_preset_flow.json"):  # the preset, then with flow
+# the preset as it trains now (compiled step), the same trained eagerly, then with flow
+for name in ("cpu_preset.json", "cpu_preset_eager.json", "cpu_preset_flow.json"):
     preset_file = ROOT / "docs" / name
     if not preset_file.is_file():
         continue
@@ -326,9 +328,11 @@ for name in ("cpu_preset.json", "cpu_preset_flow.json"):  # the preset, then wit
           f"{preset['mean_max_reward']:.3f}")
 
 # %% [markdown]
-# **Answer.** The three seeds differ by more than 10 points of success, far more than the
-# standard error of any one of them: the training seed is the largest source of noise in this
-# notebook, which is why a single-run difference of a few points above is a lead, not a result.
+# **Answer.** Over the six runs of the preset (three trained through the compiled step, three
+# eagerly: the same function to float rounding, but float rounding alone sends training down
+# another path) the seeds differ by up to 13 points of success, far more than the standard
+# error of any one of them: the training seed is the largest source of noise in this notebook,
+# which is why a single-run difference of a few points above is a lead, not a result.
 # On average the preset succeeds in a little under 60% of the episodes, with a score above
 # 0.95; LeRobot's image policy, after about 7 hours on a GPU, succeeds in 64%. Flow matching,
 # over the same three seeds, succeeds as often on average but scores lower on every seed:
