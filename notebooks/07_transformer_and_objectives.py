@@ -119,12 +119,13 @@ print(f"{'output':<28} {tuple(out.shape)}  (B, T, action_dim)")
 #   `FlowMatchEulerDiscreteScheduler`).
 #
 # To compare plans, we need a trained network of each kind. If you ran `benchmarks/ablate.py`,
-# its `cpu`-preset networks are used. Otherwise **the next cell trains three short runs, about a
-# minute each on a 2-core CPU** (2 epochs of the `cpu` preset's network, eager torch: for runs
-# this short the compiled step would spend longer compiling than training), with a progress bar,
-# into `runs/notebook_07/`, where the next run of this notebook finds them. Two epochs make
-# rough policies, enough to see how each sampler moves a plan; section 5 has the measured
-# comparison of well-trained ones. In the quick test mode the runs are tiny.
+# its `cpu`-preset networks are used. Otherwise **the next cell trains three short runs, about
+# half a minute each on a 2-core CPU** (one epoch of the `cpu` preset's network with a short
+# warm-up, eager torch: for runs this short the compiled step would spend longer compiling than
+# training), with a progress bar, into `runs/notebook_07/`, where the next run of this notebook
+# finds them. One epoch makes rough policies, enough to see how each sampler moves a plan;
+# section 5 has the measured comparison of well-trained ones. In the quick test mode the runs
+# are tiny.
 
 # %%
 policies = {}
@@ -135,9 +136,10 @@ for objective, ablation_run in (("epsilon", "baseline"), ("sample", "sample"), (
                else ROOT / "runs" / "notebook_07") / objective
         checkpoint = out / "last.pt"
         if not checkpoint.is_file():
-            preset, epochs = ("tiny", 2) if SMOKE else ("cpu", 2)
+            preset, epochs, warmup = ("tiny", 2, 5) if SMOKE else ("cpu", 1, 100)
             train(make_config(preset, "keypoints", str(out), policy={"objective": objective},
-                              epochs=epochs, cpu_speed=False), progress=not SMOKE)
+                              epochs=epochs, warmup_steps=warmup, cpu_speed=False),
+                  progress=not SMOKE)
     policies[objective] = DiffusionPolicy.load(checkpoint)
     cfg = policies[objective].config
     print(f"{objective:>8}: {checkpoint} ({cfg.sampler}-{cfg.num_inference_steps} by default)")
