@@ -38,9 +38,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from dp_tutorial import smoke_mode
+from dp_tutorial.machine import use_idle_cores
 from dp_tutorial import two_paths as tp
 
 SMOKE = smoke_mode()
+THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
 TASK = tp.TaskConfig()
 COLOURS = {tp.ABOVE: "tab:blue", tp.BELOW: "tab:green", tp.COLLIDES: "tab:red"}
 NAMES = {tp.ABOVE: "passes above", tp.BELOW: "passes below", tp.COLLIDES: "hits the obstacle"}
@@ -202,8 +204,8 @@ plt.show()
 # $$x_{k-1} = \frac{1}{\sqrt{\alpha_k}}\left(x_k - \frac{\beta_k}{\sqrt{1 - \bar\alpha_k}}\,
 #   \varepsilon_\theta(x_k, k, o)\right) + \sigma_k z, \qquad z \sim \mathcal N(0, I).$$
 #
-# diffusers' `DDPMScheduler.step` computes this same update by way of the predicted $x_0$, which
-# it clips to $[-1, 1]$ (`clip_sample`), and uses
+# diffusers' `DDPMScheduler.step` computes this update by way of the predicted $x_0$, which it
+# first clips to $[-1, 1]$ (`clip_sample`), so the two agree whenever the clip is inactive; it uses
 # $\sigma_k^2 = \beta_k (1 - \bar\alpha_{k-1}) / (1 - \bar\alpha_k)$. The schedule here is the
 # paper's squared cosine (`squaredcos_cap_v2`), with $K$ = 50 steps instead of 100.
 #
@@ -254,6 +256,8 @@ plt.show()
 # - `04_vision_encoder`: the ResNet that turns camera frames into the condition.
 # - `05_training`: the loss of section 4 on real data, and a training run.
 # - `06_ddim_inference`: acting with fewer denoising steps (DDIM) and receding-horizon control.
+# - `07_transformer_and_objectives`: the paper's transformer, and two other things to regress.
+# - `08_what_matters`: each design choice measured side by side.
 
 # %% [markdown]
 # ## What we learned

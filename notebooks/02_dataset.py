@@ -34,6 +34,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from dp_tutorial import smoke_mode
+from dp_tutorial.machine import use_idle_cores
 from dp_tutorial.dataset import (
     PushTImageDataset,
     PushTStateDataset,
@@ -47,6 +48,7 @@ from dp_tutorial.normalize import unnormalize_data
 from dp_tutorial.store import LAYOUT, get_data_path, open_pusht_zarr
 
 SMOKE = smoke_mode()
+THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
 path = get_data_path()  # argument, then $DP_TUTORIAL_DATA, then data/, else download (31 MB)
 root = open_pusht_zarr(path)  # a directory store or the .zip, read-only
 print(path)
@@ -55,8 +57,8 @@ print(path)
 # ## 1. The store
 #
 # The data is one zarr group. `meta/episode_ends` cuts the frame axis into episodes; every
-# array under `data/` has one row per recorded frame (10 Hz). `state` and `action` are in
-# pixels of the 512 x 512 workspace; the image is a 96 x 96 rendering of the same scene.
+# array under `data/` has one row per recorded frame (10 Hz). Positions in `state` and `action`
+# are in pixels of the 512 x 512 workspace (the block angle, `state[4]`, in radians); the image is a 96 x 96 rendering of the same scene.
 
 # %%
 print(root.tree())

@@ -39,6 +39,7 @@ from diffusers import DDPMScheduler
 from diffusers.training_utils import EMAModel
 
 from dp_tutorial import smoke_mode
+from dp_tutorial.machine import use_idle_cores
 from dp_tutorial.dataset import PushTStateDataset, make_dataloader
 from dp_tutorial.normalize import unnormalize_data
 from dp_tutorial.store import get_data_path
@@ -46,6 +47,7 @@ from dp_tutorial.policy import DiffusionPolicy
 from dp_tutorial.train import make_config, train
 
 SMOKE = smoke_mode()
+THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
 torch.manual_seed(0)
 dataset = PushTStateDataset(get_data_path(), obs_type="keypoints", max_episodes=4 if SMOKE else None)
 print(f"{len(dataset)} training windows; an item holds",
@@ -190,7 +192,7 @@ print("files of the run:", sorted(p.name for p in out.iterdir()))
 # then ignores `power` and uses its other warm-up, $(1 + s) / (10 + s)$. Both rise towards the
 # cap 0.9999; they differ in shape. Early on the Colab's averages over fewer steps (it weights
 # new weights more), and from about 6,500 steps on over more. The cell prints the crossing and
-# each one's averaging window, $1 / (1 - \text{decay})$ steps, after 15,000 steps (the order of
+# each one's averaging window, $1 / (1 - \text{decay})$ steps, after 31,248 steps (the length of
 # a `cpu`-preset run).
 
 # %%
@@ -206,7 +208,7 @@ ax.set(xscale="log", yscale="log", xlabel="optimizer step",
 ax.legend()
 plt.show()
 crossing = next(s for s in range(2, 100_000) if colab.get_decay(s) > ours.get_decay(s))
-end_step = 15_000  # the order of a cpu-preset run
+end_step = 31_248  # the length of a cpu-preset run (84 epochs of 372 batches)
 for name, ema in (("ours", ours), ("Colab's", colab)):
     print(f"{name:>8}: averages over ~{1 / (1 - ema.get_decay(end_step)):,.0f} steps at step "
           f"{end_step:,}")

@@ -46,6 +46,7 @@ from IPython.display import display
 from matplotlib.patches import Patch
 
 from dp_tutorial import smoke_mode
+from dp_tutorial.machine import use_idle_cores
 from dp_tutorial.colab import trained_policy
 from dp_tutorial.normalize import unnormalize_data
 from dp_tutorial.env import PushTEnv, to_body_frame, to_world_frame
@@ -55,6 +56,7 @@ from dp_tutorial.train import make_config, train
 from dp_tutorial.video import show_video, write_mp4
 
 SMOKE = smoke_mode()
+THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
 ROOT = Path("..")  # the repository, seen from notebooks/
 workdir = Path(tempfile.mkdtemp(prefix="dp_tutorial_06_"))
 WORKSPACE = dict(extent=(0, 512, 512, 0))  # draw 512 x 512 frames in workspace pixels
@@ -169,8 +171,8 @@ for sampler, k in settings:
 
 # %% [markdown]
 # Time grows with the number of network calls. Fewer calls are not free, though: on this
-# small, briefly trained network DDIM's deterministic jumps succeed less often than DDPM's
-# 100 noisy steps (notebook 08 has the measurement, read here from `docs/ablations.json`).
+# small network trained for 42 epochs (the `cpu` preset at half its steps, not necessarily the
+# policy loaded here) DDIM's deterministic jumps succeed less often than DDPM's 100 noisy steps (notebook 08 has the measurement, read here from `docs/ablations.json`).
 # Which steps DDIM takes matters too: diffusers' default spacing, `leading`, makes DDIM-10 visit
 # k = 90, 80, ..., 0, so it starts from a sample it treats as partly clean, and DDIM-1 takes only
 # k = 0; `timestep_spacing="trailing"` counts down from the last step instead (99, 89, ..., 9).
@@ -189,7 +191,8 @@ for name in ("baseline", "ddim_20", "ddim_10", "ddim_5"):
         print(f"{ev['sampler'].upper()}-{ev['num_inference_steps']:<4} success "
               f"{100 * ev['success_rate']:5.1f}% ± {100 * ev['success_se']:.1f} over "
               f"{ev['episodes']} episodes (the 42-epoch UNet)")
-#
+
+# %% [markdown]
 # ## 4. Multimodality: two ways to push
 #
 # Diffusion samples a distribution, not a mean. Below, the agent stands just beyond the tip of

@@ -42,12 +42,14 @@ import matplotlib.pyplot as plt
 import torch
 
 from dp_tutorial import smoke_mode
+from dp_tutorial.machine import use_idle_cores
 from dp_tutorial.env import PushTEnv
 from dp_tutorial.policy import DiffusionPolicy, as_batch, stack_observations
 from dp_tutorial.train import make_config, train
 from dp_tutorial.transformer import TransformerForDiffusion
 
 SMOKE = smoke_mode()
+THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
 ROOT = Path("..")  # the repository, seen from notebooks/
 torch.manual_seed(0)
 obs_horizon, pred_horizon, action_dim, keypoint_dim = 2, 16, 2, 20
@@ -124,7 +126,7 @@ print(f"{'output':<28} {tuple(out.shape)}  (B, T, action_dim)")
 # warm-up, eager torch: for runs this short the compiled step would spend longer compiling than
 # training), with a progress bar, into `runs/notebook_07/`, where the next run of this notebook
 # finds them. One epoch makes rough policies, enough to see how each sampler moves a plan;
-# section 5 has the measured comparison of well-trained ones. In the quick test mode the runs
+# notebook 08 (sections 1 and 5) has the measured comparison of longer-trained ones. In the quick test mode the runs
 # are tiny.
 
 # %%
@@ -154,9 +156,8 @@ for objective, ablation_run in (("epsilon", "baseline"), ("sample", "sample"), (
 # point along a nearly straight line; how straight is hard to judge from whole plans drawn on top
 # of each other, so the cell also measures it: for each of the 16 action points, the distance
 # from its start to its end (the chord) divided by the length of the path it takes through the
-# 10 steps, averaged over the points (1 = a straight line). On well-trained networks all three
-# are close to straight, and flow's is the straightest by a small margin; the short runs here
-# may order them differently.
+# 10 steps, averaged over the points (1 = a straight line). The cell measures it for the networks
+# at hand; rough, briefly trained ones may order the three differently.
 
 # %%
 env = PushTEnv(obs_type="keypoints", legacy=True)
@@ -194,7 +195,8 @@ plt.show()
 # - The objective is what the network regresses: the noise, the clean actions, or the velocity
 #   of a straight path; the policy, the loop and the command line stay the same.
 # - Flow matching's sampler is Euler integration along that velocity; the diffusion objectives
-#   use DDPM or DDIM. Measured per action point on trained networks, all three move their
-#   samples along nearly straight paths, flow's the straightest by a mild margin.
+#   use DDPM or DDIM. How straight each moves its samples is measured per action point (the
+#   chord over the path length); flow's straight training path suggests it should be the most
+#   direct.
 # - The paper advises starting with the UNet; the transformer is more sensitive to its
 #   hyperparameters. Notebook 08 measures which choices help on Push-T.

@@ -191,7 +191,7 @@ for _, name in sorted(ddim) + sorted(euler):
 # **Answer.** For the noise-predicting network, DDPM with all 100 steps is best. Deterministic DDIM
 # loses a lot at 10 steps and does not catch up even at 100: on this briefly trained network the
 # fresh noise DDPM adds at each step may help it recover from its own errors. For flow, 10 to 20
-# Euler steps match DDPM-100; one step fails; 100 steps scored below 20, within noise. Latency
+# Euler steps match DDPM-100; one Euler step loses most of it; 100 steps scored below 20, within noise. Latency
 # grows with the steps: flow's 10 steps are about 10x faster than DDPM's 100.
 # **How sure:** the DDPM-vs-DDIM-10 gap is several standard errors; neighbouring step counts
 # are within noise of each other.
@@ -250,7 +250,8 @@ for name in names:
 # %% [markdown]
 # **Answer.** Executing 8 of the 16 actions (the paper's choice) is best here. 4 is within noise
 # but rougher; 12 is clearly worse: a plan followed that long reacts too late to how the T
-# actually moved. Earlier measurements on an older preset agree (4, 6 or 10 no better than 8).
+# actually moved. On a later, 84-epoch network 6 actions per plan did as well as 8, within noise
+# (`docs/results.md`).
 # **How sure:** 12 against 8 is several standard errors; 4 against 8 is noise.
 #
 # ## 7. Which is smoother?
@@ -281,10 +282,12 @@ plt.show()
 #
 # ## 8. The preset that came out of it
 #
-# Every answer above favoured the paper's own choices: predict the noise and sample with DDPM's
+# Every answer above favoured the choices of the paper and its reference code: predict the
+# noise and sample with DDPM's
 # 100 steps, keep the past action in the loss, act with the EMA's weights, execute 8 of 16
 # actions, use the UNet. What is left to spend is the time: the rows above trained 42 epochs,
-# and 84 fit in the half-hour budget on the 2-core machine they were measured on. The last two
+# and 84 take 22 minutes alone on a 2-core CPU with the compiled training step
+# (`docs/results.md`; with other work beside them here, 34 to 38). The last two
 # rows measure what doubling the steps does for the two leading objectives.
 
 # %%
@@ -349,6 +352,7 @@ for name in ("cpu_preset.json", "cpu_preset_eager.json", "cpu_preset_flow.json")
 # - Fewer denoising steps are not free for a noise-predicting network: DDIM-10 loses nearly half
 #   of the successes of DDPM-100 here. Latency is better bought with flow, or with the optional
 #   int8 copy (`docs/benchmarks.md`).
-# - The transformer needs far more training than the UNet on Push-T.
+# - At 42 epochs the 1.2M-parameter transformer did not learn the task; whether longer
+#   training or tuning fixes it was not measured here.
 # - One run is not a result: with 200 episodes a success rate is known to about 3.5 points, and
 #   another training seed moves it by more than that.
