@@ -3,13 +3,14 @@ on 200 test episodes (seeds 100000-100199, legacy resets, 300 steps), with train
 
     python benchmarks/preset_seeds.py                       # seeds 0, 1, 2 (about 1.5 h on 2 cores)
     python benchmarks/preset_seeds.py --seeds 1 --runs runs/preset   # one seed (resumes a crash)
-    python benchmarks/preset_seeds.py --objective flow --runs runs/preset_flow \
-        --json docs/cpu_preset_flow.json                    # the preset with another objective
+    python benchmarks/preset_seeds.py --objective flow      # another objective: runs/preset_flow,
+                                                            # docs/cpu_preset_flow.json
+    python benchmarks/preset_seeds.py --net transformer     # the preset's transformer
 
-Each seed trains with `python -m dp_tutorial.train --preset cpu --obs keypoints --seed S` (the
-same code path), into ``--runs``/seed_S; a finished run is not retrained. Writes
-``docs/cpu_preset.json``: per seed and averaged, success rate with its standard error, mean max
-reward, jitter, chunk jump and training minutes.
+Each seed trains as `python -m dp_tutorial.train --preset cpu --obs keypoints --seed S` would
+(with ``--net`` and ``--objective`` as given), into ``--runs``/seed_S; a finished run is not
+retrained. Writes ``docs/cpu_preset.json`` (or its variant's file): per seed and averaged,
+success rate with its standard error, mean max reward, jitter, chunk jump and training minutes.
 """
 
 from __future__ import annotations
@@ -52,19 +53,26 @@ def train_seed(seed: int, folder: Path, policy: dict) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--runs", default=str(ROOT / "runs" / "preset"))
+    parser.add_argument("--runs", help="run folders (default: runs/preset, with the changed "
+                        "objective or network appended, as runs/preset_flow)")
     parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--json", default=str(ROOT / "docs" / "cpu_preset.json"))
+    parser.add_argument("--json", help="results (default: docs/cpu_preset.json, with the changed "
+                        "objective or network appended, as docs/cpu_preset_flow.json)")
     parser.add_argument("--objective", choices=("epsilon", "sample", "flow"),
                         help="train the preset with this objective instead of its own")
+    parser.add_argument("--net", choices=("unet", "transformer"),
+                        help="train the preset with this noise network instead of its UNet")
     args = parser.parse_args()
-    json_path = Path(args.json)
+    suffix = "".join(f"_{value}" for value in (args.objective, args.net) if value)
+    json_path = Path(args.json or ROOT / "docs" / f"cpu_preset{suffix}.json")
+    runs_root = Path(args.runs or ROOT / "runs" / f"preset{suffix}")
     summary = json.loads(json_path.read_text()) if json_path.is_file() else {"runs": []}
     runs = {run["seed"]: run for run in summary["runs"]}
-    overrides = {"objective": args.objective} if args.objective else {}
+    overrides = {key: value for key, value in (("objective", args.objective),
+                                               ("network", args.net)) if value}
     cfg = make_config("cpu", "keypoints", "unused", policy=overrides)
     for seed in args.seeds:
-        folder = Path(args.runs) / f"seed_{seed}"
+        folder = runs_root / f"seed_{seed}"
         minutes = train_seed(seed, folder, overrides)
         policy = DiffusionPolicy.load(folder / CHECKPOINT)
         metrics = evaluate(policy, EvalConfig(episodes=args.episodes, videos=0), progress=False)
@@ -84,8 +92,9 @@ def main() -> int:
         done = [runs[s] for s in sorted(runs)]
         pcfg = cfg.policy
         summary = {
-            "command": "python benchmarks/preset_seeds.py" + (
-                f" --objective {args.objective}" if args.objective else ""),
+            "command": "python benchmarks/preset_seeds.py" + "".join(
+                f" --{flag} {value}" for flag, value in (("objective", args.objective),
+                                                         ("net", args.net)) if value),
             "change": f"{pcfg.network}, {pcfg.objective}, {cfg.epochs} epochs, "
                       f"{pcfg.sampler}-{pcfg.num_inference_steps}",
             "runs": done,

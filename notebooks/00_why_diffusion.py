@@ -36,6 +36,7 @@ if importlib.util.find_spec("dp_tutorial") is None:
 # %%
 import matplotlib.pyplot as plt
 import numpy as np
+import torch
 
 from dp_tutorial import smoke_mode
 from dp_tutorial.machine import use_idle_cores
@@ -163,6 +164,37 @@ for ax in axes:
 plt.show()
 
 # %% [markdown]
+# What `two_paths` does, written out (section 4 gives the formulas). Training noises a
+# demonstrated path $x_0$ to a random step $k$ and regresses the noise: the cell computes that
+# loss on one batch (training repeats it with an Adam step after each; compare it with the final
+# loss printed above). Sampling starts from noise and lets the scheduler remove the predicted
+# noise one step at a time; the cell checks the hand-written sampler against `tp.sample_paths`
+# (same seed, same paths). diffusers numbers the steps 0 to K - 1: its step $k$ takes the sample
+# at noise level $k + 1$ to level $k$, so step 0 returns the clean path.
+
+# %%
+scheduler = tp.make_scheduler(config)
+generator = torch.Generator().manual_seed(0)
+x0 = torch.as_tensor(demos.paths[:256], dtype=torch.float32)  # a batch of clean paths (B, T, 2)
+cond = torch.as_tensor(demos.starts[:256], dtype=torch.float32)  # their starts (B, 2)
+noise = torch.randn(x0.shape, generator=generator)
+k = torch.randint(config.num_train_timesteps, (len(x0),), generator=generator)
+noisy = scheduler.add_noise(x0, noise, k)  # sqrt(abar) x_0 + sqrt(1 - abar) eps at level k
+with torch.no_grad():
+    loss = torch.nn.functional.mse_loss(diffusion.model(noisy, k, cond), noise)
+print(f"the training loss on one batch of demonstrations: {loss:.4f}")  # (B, T, 2) -> scalar
+
+scheduler.set_timesteps(config.num_train_timesteps)  # DDPM visits every step, K - 1 down to 0
+generator = torch.Generator().manual_seed(0)
+x = torch.randn((len(starts), diffusion.model.horizon, 2), generator=generator)  # x_K: noise
+with torch.no_grad():
+    for k in scheduler.timesteps:
+        eps = diffusion.model(x, k.expand(len(x)), torch.as_tensor(starts, dtype=torch.float32))
+        x = scheduler.step(eps, k, x, generator=generator).prev_sample  # one level less noise
+assert np.allclose(x.numpy(), tp.sample_paths(diffusion.model, starts, seed=0), atol=1e-6)
+print(f"sampled {len(x)} paths by hand: the same as tp.sample_paths")
+
+# %% [markdown]
 # Below, eight samples from that one start along the reverse process, from the noise $x_K$
 # ($K$ = 50) to the paths $x_0$, each coloured by the way its final path $x_0$ takes. Early on
 # every sample is noise; its way emerges as the noise is removed, and the last steps smooth it.
@@ -181,6 +213,9 @@ for ax, k in zip(axes, steps, strict=True):
 axes[-1].legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize=8)
 fig.suptitle("Denoising eight samples from one start, coloured by the way $x_0$ takes")
 plt.show()
+for k in steps:
+    print(f"x_{k}: {(tp.classify_paths(chain[K - k]) == final).mean():.0%} of the samples "
+          "already take the way they end on")
 
 # %% [markdown]
 # ## 4. The math: denoising diffusion (DDPM)

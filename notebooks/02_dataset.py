@@ -7,7 +7,7 @@
 # them. This notebook walks through `dp_tutorial.dataset`, the module that does it:
 #
 # 1. the zarr store: which arrays it holds and what they mean;
-# 2. the episodes and their lengths;
+# 2. the episodes, their lengths and the operators' pauses;
 # 3. the three horizons as a timeline, and why the predicted actions start one step in the past;
 # 4. padding: how a window at an episode's start or end is filled, shown on a real episode;
 # 5. normalization to [-1, 1], before and after;
@@ -85,6 +85,31 @@ print(f"distance from action t to agent position t + 1: median {np.median(gap):.
 print("image value range:", root["data/img"][0].min(), "..", root["data/img"][0].max())
 
 # %% [markdown]
+# Why positions? A policy's actions are never exact. The cell gives every action of every
+# demonstration an independent error (standard deviation 1 px per coordinate), read once as
+# positions and once as velocities (each step's move, added up). A position's error stays its
+# own; a velocity's error is carried into every later position until the policy looks again
+# and corrects it. Diffusion Policy executes Ta = 8 actions before it looks again, so the cell
+# prints the drift after 8 actions and, for a policy that never looks again, after a whole
+# episode. Less compounding error is one of the two reasons the paper suggests (Sec. IV-B)
+# for Diffusion Policy working better with position actions.
+
+# %%
+rng = np.random.default_rng(0)
+drift = {(kind, span): [] for kind in ("position", "velocity") for span in ("8 actions", "episode")}
+for s, e in zip(starts, ends, strict=True):
+    commanded = action[s:e]
+    error = rng.normal(0.0, 1.0, commanded.shape)  # pixels, one draw per action
+    deltas = np.diff(commanded, axis=0, prepend=commanded[:1])  # the same actions as velocities
+    as_velocity = commanded[0] + np.cumsum(deltas + error, axis=0)  # the moves, added up
+    for span, last in (("8 actions", min(8, len(commanded)) - 1), ("episode", -1)):
+        drift["position", span].append(np.linalg.norm(error[last]))
+        drift["velocity", span].append(np.linalg.norm(as_velocity[last] - commanded[last]))
+for (kind, span), values in drift.items():
+    print(f"as {kind:8s}, after {span:9s}: distance from the intended position, median "
+          f"{np.median(values):5.1f} px")
+
+# %% [markdown]
 # ## 2. Episodes
 #
 # Episode `i` spans frames `ends[i-1]:ends[i]`. The cell prints how many there are and how
@@ -100,6 +125,22 @@ ax.hist(lengths, bins=30, color="tab:blue")
 ax.set(xlabel="episode length (frames at 10 Hz)", ylabel="episodes", title="Episode lengths")
 plt.tight_layout()
 plt.show()
+
+# %% [markdown]
+# The operators also paused. A step whose action equals the previous one exactly is an **idle
+# action**: the mouse stood still (the actions are whole pixels, so "equal" is exact). The
+# paper (Sec. IV-C) singles these out: from its real-robot runs it reports that policies which
+# predict one action at a time can learn to copy the pause and get stuck, while a policy that
+# predicts a whole sequence sees the pause inside a longer motion. The cell counts them.
+
+# %%
+moves = np.concatenate([np.linalg.norm(np.diff(action[s:e], axis=0), axis=1)
+                        for s, e in zip(starts, ends, strict=True)])  # within episodes only
+paused = [np.any(np.linalg.norm(np.diff(action[s:e], axis=0), axis=1) == 0)
+          for s, e in zip(starts, ends, strict=True)]
+print(f"idle actions: {np.mean(moves == 0):.1%} of steps ({np.sum(moves == 0)} of "
+      f"{len(moves)}) repeat the previous action exactly; {sum(paused)} of {len(paused)} "
+      "episodes pause at least once")
 
 # %% [markdown]
 # ## 3. Three horizons
@@ -210,7 +251,7 @@ state_data = PushTStateDataset(path, max_episodes=20 if SMOKE else None)
 print("stats:", {key: {k: v.round(1) for k, v in s.items()} for key, s in state_data.stats.items()})
 print(f"{len(state_data)} windows; item shapes:",
       {key: tuple(value.shape) for key, value in state_data[0].items()})
-fig, axes = plt.subplots(1, 2, figsize=(10, 2.8))
+fig, axes = plt.subplots(1, 2, figsize=(10, 2.8), sharey=True)
 raw = action[: state_data.episode_ends[-1]]
 axes[0].hist(raw, bins=40, label=["x", "y"])
 axes[0].set(title="action, pixels", xlabel="commanded position (px)", ylabel="frames")
@@ -220,6 +261,7 @@ for ax in axes:
     ax.legend()
 plt.tight_layout()
 plt.show()
+print("normalized action range: min", state_data.action.min(0), "max", state_data.action.max(0))
 
 # %% [markdown]
 # ## 6. A batch
@@ -268,6 +310,9 @@ plt.show()
 # - The Push-T store holds the episodes' states, actions (commanded agent positions in
 #   pixels), 96 x 96 frames (0..255 on disk) and block keypoints, one row per 10 Hz frame;
 #   `meta/episode_ends` cuts it into episodes (section 2 prints how many and how long).
+# - The actions are positions, and the operators sometimes paused (idle actions, section 2):
+#   the paper reports that predicting a sequence rather than one action keeps a policy from
+#   getting stuck there.
 # - A training example is one window of `pred_horizon` frames: the first `obs_horizon` give the
 #   observation, all of them give the actions to predict, so the prediction starts at the oldest
 #   observation, one step in the past (the reference code's and the Colab's choice; the

@@ -128,6 +128,9 @@ axes[1].set(xlabel="diffusion step k", ylabel="diffusion step k",
 fig.colorbar(image, ax=axes[1], label="cosine similarity")
 plt.tight_layout()
 plt.show()
+similarity = unit @ unit.T
+print(f"cosine similarity of neighbouring steps (k, k + 1): mean "
+      f"{similarity.diagonal(1).mean():.3f}; of k = 0 and k = 99: {similarity[0, 99]:.3f}")
 
 # %% [markdown]
 # ## 4. The whole UNet

@@ -250,6 +250,7 @@ ax.set(title="global_cond of one observation (untrained encoder)", xlabel="index
 ax.legend(loc="upper right", fontsize=8)
 plt.tight_layout()
 plt.show()
+print(f"smallest image feature: {per_frame[:, :-2].min():.3f}")
 
 # %% [markdown]
 # The pooled features are non-negative (the trunk ends in a ReLU); the two agent

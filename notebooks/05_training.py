@@ -73,9 +73,12 @@ for ax, k in zip(axes, steps, strict=True):
     noisy = scheduler.add_noise(clean, noise, torch.tensor([k]))
     xy = unnormalize_data(noisy[0].numpy(), dataset.stats["action"])
     ax.plot(xy[:, 0], xy[:, 1], "-o", ms=3, color="tab:red")
-    ax.set(title=f"k = {k}", xlim=(0, 512), ylim=(512, 0), aspect="equal")
+    ax.set(title=f"k = {k}", xlim=(0, 512), ylim=(512, 0), aspect="equal", xlabel="x (px)")
+axes[0].set_ylabel("y (px, down)")
 fig.suptitle("Forward process on a demonstrated action sequence (pixels)")
 plt.show()
+print("signal scale sqrt(abar_k) at these k:",
+      scheduler.alphas_cumprod[steps].sqrt().numpy().round(4))
 
 # %% [markdown]
 # ## 2. The noise schedule
@@ -97,7 +100,8 @@ linear = DDPMScheduler(num_train_timesteps=100, beta_schedule="linear")
 fig, ax = plt.subplots(figsize=(6, 3.5))
 ax.plot(scheduler.alphas_cumprod.sqrt(), label="squaredcos_cap_v2 (Diffusion Policy)")
 ax.plot(linear.alphas_cumprod.sqrt(), label="linear")
-ax.set(xlabel="diffusion step k", ylabel=r"signal scale $\sqrt{\bar\alpha_k}$", ylim=(0, 1.02))
+ax.set(xlabel="diffusion step k", ylabel=r"signal scale $\sqrt{\bar\alpha_k}$", ylim=(0, 1.02),
+       title="Noise schedules with 100 training steps")
 ax.legend()
 plt.show()
 for name, sched in (("squaredcos_cap_v2", scheduler), ("linear", linear)):
@@ -166,7 +170,8 @@ fig, ax = plt.subplots(figsize=(6, 3.5))
 epochs = [h["epoch"] for h in history]
 ax.plot(epochs, [h["train_loss"] for h in history], "-o", label="train")
 ax.plot(epochs, [h["val_loss"] for h in history], "-o", label="validation (EMA weights)")
-ax.set(xlabel="epoch", ylabel="noise MSE", yscale="log")
+ax.set(xlabel="epoch", ylabel="noise MSE", yscale="log",
+       title=f"Training run: {len(history)} epochs of the {preset} preset")
 ax.legend()
 plt.show()
 print("files of the run:", sorted(p.name for p in out.iterdir()))
@@ -191,9 +196,27 @@ print("files of the run:", sorted(p.name for p in out.iterdir()))
 # The reference Colab passes `power=0.75` without `use_ema_warmup=True`, and current diffusers
 # then ignores `power` and uses its other warm-up, $(1 + s) / (10 + s)$. Both rise towards the
 # cap 0.9999; they differ in shape. Early on the Colab's averages over fewer steps (it weights
-# new weights more), and from about 6,500 steps on over more. The cell prints the crossing and
+# new weights more), and later over more. The second cell below prints the crossing and
 # each one's averaging window, $1 / (1 - \text{decay})$ steps, after 31,248 steps (the length of
 # a `cpu`-preset run).
+#
+# First the update written out, checked against `EMAModel.step` on a weight that moves by 1
+# at every step:
+
+# %%
+weight = torch.nn.Parameter(torch.zeros(1))
+library = EMAModel([weight], power=0.75, use_ema_warmup=True, decay=0.9999)
+by_hand = weight.detach().clone()  # the average starts as a copy of the weights
+for step in range(1, 201):  # EMAModel counts the steps from 1
+    with torch.no_grad():
+        weight += 1.0  # stands for one optimizer step
+    library.step([weight])
+    s = step - 1  # steps before this one
+    decay = min(0.9999, 1 - (1 + s) ** -0.75)  # 0 at the first step: the average is the weight
+    by_hand = decay * by_hand + (1 - decay) * weight.detach()
+assert torch.allclose(by_hand, library.shadow_params[0], rtol=1e-6)
+print(f"after 200 steps the weight is {weight.item():.0f}; its average "
+      f"{by_hand.item():.2f} by hand, {library.shadow_params[0].item():.2f} by EMAModel")
 
 # %%
 params = [torch.nn.Parameter(torch.zeros(1))]
@@ -204,7 +227,8 @@ fig, ax = plt.subplots(figsize=(6, 3.5))
 ax.plot(step_axis, [1 - ours.get_decay(s) for s in step_axis], label="use_ema_warmup=True (ours)")
 ax.plot(step_axis, [1 - colab.get_decay(s) for s in step_axis], label="Colab's call")
 ax.set(xscale="log", yscale="log", xlabel="optimizer step",
-       ylabel="1 - decay (weight of the newest weights)")
+       ylabel="1 - decay (weight of the newest weights)",
+       title="EMA warm-up: ours against the Colab's call")
 ax.legend()
 plt.show()
 crossing = next(s for s in range(2, 100_000) if colab.get_decay(s) > ours.get_decay(s))

@@ -128,13 +128,18 @@ start = cfg.obs_horizon - 1
 fig, axes = plt.subplots(1, len(shown), figsize=(3 * len(shown), 3.3), sharex=True, sharey=True)
 for ax, k in zip(axes, shown, strict=True):
     ax.imshow(frame, **WORKSPACE)
-    ax.plot(trajectory[k, :, 0], trajectory[k, :, 1], "-o", ms=2, color="tab:red", alpha=0.6)
+    ax.plot(trajectory[k, :, 0], trajectory[k, :, 1], "-o", ms=2, color="tab:red", alpha=0.6,
+            label=f"{cfg.pred_horizon} planned")
     chunk = trajectory[k, start : start + cfg.action_horizon]
-    ax.plot(chunk[:, 0], chunk[:, 1], "-", lw=3, color="tab:red")
+    ax.plot(chunk[:, 0], chunk[:, 1], "-", lw=3, color="tab:red",
+            label=f"{cfg.action_horizon} executed")
     ax.set(title=f"step {k} of {len(trajectory) - 1}", xlim=(0, 512), ylim=(512, 0))
 axes[0].set(xlabel="x (pixels)", ylabel="y (pixels)")
+axes[0].legend(fontsize=7, loc="lower left")
 fig.suptitle("One plan denoised from noise (thick: the executed actions)")
 plt.show()
+print("largest distance to the final plan (px) at these steps:",
+      [round(float(np.abs(trajectory[k] - trajectory[-1]).max())) for k in shown])
 
 # %% [markdown]
 # ## 3. DDPM and DDIM
@@ -255,6 +260,9 @@ if measured:
                 title="where a new plan starts vs the old plan")
     plt.tight_layout()
     plt.show()
+    for h, e in measured:
+        print(f"Ta = {h:2d}: success {100 * e['success_rate']:.1f}% ± {100 * e['success_se']:.1f}, "
+              f"jump at a new plan {e['chunk_jump']:.1f} px")
 else:
     print("docs/ablations.json is missing: run python benchmarks/ablate.py")
 

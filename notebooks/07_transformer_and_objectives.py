@@ -35,6 +35,7 @@ if importlib.util.find_spec("dp_tutorial") is None:
     sys.path.insert(0, str(repo))  # this kernel started before the install
 
 # %%
+import json
 import tempfile
 from pathlib import Path
 
@@ -75,8 +76,36 @@ for ax, mask, title, xlabel in (
     ax.imshow(torch.isfinite(mask).numpy(), cmap="gray", vmin=0, vmax=1)
     ax.set(title=title, xlabel=xlabel, ylabel="attending action step")
 axes[1].set_xticks(range(1 + obs_horizon), ["step k", "frame 0", "frame 1"], rotation=45)
+fig.suptitle("The official attention masks (white: may attend, black: masked)")
 plt.tight_layout()
 plt.show()
+
+# %% [markdown]
+# The masks make the transformer a GPT over the plan, and they cost it dearly when training is
+# short. To remove noise from action step $t$ it helps to see the noisy steps around it, on
+# both sides; with causal self-attention the first steps see almost nothing. The official
+# model also feeds the condition tokens to cross-attention at the small scale of its
+# initialization (no LayerNorm), so the observations start with little influence. The official
+# code trains for thousands of epochs; a CPU run gets a few dozen. The cell prints four
+# variants of the `cpu` preset's 1.2M-parameter transformer over the same first 5 epochs
+# (`python benchmarks/transformer_levers.py`): the validation loss after each, and how much the
+# loss rises when each sample's observations are swapped for another's (how much it uses them).
+# The `cpu` preset's transformer takes the last row: `causal_attn=False, memory_norm=True` and
+# weight decay 1e-3; `--preset paper` keeps the official choices.
+
+# %%
+levers_file = ROOT / "docs" / "transformer_levers.json"
+if levers_file.is_file():
+    levers = json.loads(levers_file.read_text())["variants"]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, row in levers.items():
+        ax.plot(range(1, row["epochs"] + 1), row["val_loss"], "o-", label=name)
+        print(f"{name:>15}: validation loss {row['val_loss'][-1]:.4f}; with other samples' "
+              f"observations {row['loss_obs_swapped']:.4f}  ({row['change']})")
+    ax.set(xlabel="epoch (371 optimizer steps each)", ylabel="validation loss (MSE of the noise)",
+           title="The transformer's first epochs, four ways", yscale="log")
+    ax.legend()
+    plt.show()
 
 # %% [markdown]
 # ## 2. Shapes through the layers
@@ -190,6 +219,9 @@ plt.show()
 #
 # - The transformer treats each action step as a token; the diffusion step and each observation
 #   frame are condition tokens it cross-attends to; its masks keep action tokens causal.
+# - Those masks are what slows it most in a short training: without them (and with the
+#   condition tokens normalized) its loss falls much faster (section 1); notebook 08 shows what
+#   the trained policy does.
 # - At the official Push-T settings it is much smaller than the paper's UNet, and every stage
 #   keeps the shape `(B, tokens, width)`.
 # - The objective is what the network regresses: the noise, the clean actions, or the velocity

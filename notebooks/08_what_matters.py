@@ -62,12 +62,12 @@ def versus(name, reference="baseline"):
             f"({diff['z']:+.1f} SE, {diff['verdict']})")
 
 
-def bars(ax, names, labels, title):
+def bars(ax, names, labels, title, xlabel="variant"):
     """Success with ± 1 standard error for some variants, on a shared 0-100% axis."""
     values = [success(n) for n in names]
     ax.bar(labels, [v for v, _ in values], yerr=[e for _, e in values], capsize=4,
            color=["tab:gray" if n == "baseline" else "tab:blue" for n in names])
-    ax.set(ylim=(0, 100), ylabel="success (%)", title=title)
+    ax.set(ylim=(0, 100), ylabel="success (%, ± 1 SE)", title=title, xlabel=xlabel)
 
 
 # %% [markdown]
@@ -92,6 +92,9 @@ bars(ax, ["baseline", "sample", "flow"], ["epsilon (DDPM-100)", "sample (DDPM-10
 plt.show()
 for name in ("sample", "flow"):
     print(versus(name))
+for name in ("baseline", "sample", "flow"):
+    print(f"{name:>8}: score {rows[name]['eval']['mean_max_reward']:.3f}, "
+          f"{rows[name]['eval']['latency_ms_batch1']:.0f} ms per plan at batch 1")
 
 # %% [markdown]
 # **Answer.** At the same number of steps, predicting the noise (the paper's choice, sampled with
@@ -118,14 +121,26 @@ for name in ("baseline", "transformer"):
           f"{rows[name]['eval']['latency_ms_batch1']:.0f} ms per plan at batch 1")
 
 # %% [markdown]
-# **Answer.** At this budget the transformer is far behind: a few percent of successes against
-# about half. Why is not settled here: its training loss at the end is more than twice the
-# UNet's with the same number of parameters, and each step costs about twice as long on a CPU,
-# but whether it learns slowly or is set up badly for so few steps was not measured. The paper also finds the transformer more sensitive to its hyperparameters and recommends
-# starting with the CNN; it trained for thousands of epochs, this for 42. **How sure:** the gap
-# is many standard errors; whether a tuned or much longer-trained transformer catches up is not
-# measured here.
-#
+# **Answer.** With the official model's choices the transformer is far behind at this budget:
+# a few percent of successes against about half, with the same number of parameters. The
+# reason is its set-up for a long training, not the architecture: notebook 07 (section 1)
+# measured that its causal masks, and the small scale at which its condition tokens enter,
+# slow its first epochs most. The `cpu` preset's transformer drops the masks, normalizes the
+# condition tokens and decays its weights less; trained for the preset's time (fewer epochs
+# than the UNet, since each of its steps costs more: the cell above prints both speeds), it
+# acts as the cell below prints. **How sure:** the official row's gap is many standard errors; the preset's
+# transformer is one or two training seeds, each over 200 episodes.
+
+# %%
+transformer_file = ROOT / "docs" / "cpu_preset_transformer.json"
+if transformer_file.is_file():
+    tuned = json.loads(transformer_file.read_text())
+    print(f"{tuned['change']}  ({tuned['command']})")
+    for run in tuned["runs"]:
+        print(f"  seed {run['seed']}: success {100 * run['success_rate']:.1f}% "
+              f"± {100 * run['success_se']:.1f}, score {run['mean_max_reward']:.3f}")
+
+# %% [markdown]
 # ## 3. Should the loss cover the past action?
 #
 # A training window starts one step in the past (`obs_horizon - 1 = 1`), so the reference
@@ -164,7 +179,7 @@ ddim = [(int(n.split("_")[1]), n) for n in rows if n.startswith("ddim_")]
 euler = [(int(n.split("_")[2]), n) for n in rows if n.startswith("flow_euler_")]
 if "flow" in rows:
     euler.append((rows["flow"]["eval"]["num_inference_steps"], "flow"))
-fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+fig, axes = plt.subplots(1, 2, figsize=(10, 3.5), sharex=True)
 for label, points, colour in (("epsilon, DDIM", sorted(ddim), "tab:blue"),
                               ("flow, Euler", sorted(euler), "tab:orange")):
     if not points:
@@ -176,15 +191,18 @@ for label, points, colour in (("epsilon, DDIM", sorted(ddim), "tab:blue"),
     axes[1].plot(steps, [rows[n]["eval"]["latency_ms_batch1"] for _, n in points], "o-",
                  label=label, color=colour)
 axes[0].axhline(success("baseline")[0], color="tab:gray", ls="--", label="epsilon, DDPM-100")
-axes[0].set(xscale="log", xlabel="denoising steps", ylabel="success (%)", ylim=(0, 100))
+axes[1].axhline(rows["baseline"]["eval"]["latency_ms_batch1"], color="tab:gray", ls="--",
+                label="epsilon, DDPM-100")
+axes[0].set(xscale="log", xlabel="denoising steps", ylabel="success (%, ± 1 SE)", ylim=(0, 100),
+            title="Success against denoising steps")
 axes[1].set(xscale="log", yscale="log", xlabel="denoising steps",
-            ylabel="ms per plan (batch 1)")
+            ylabel="ms per plan (batch 1)", title="Latency against denoising steps")
 for ax in axes:
     ax.legend(fontsize=8)
 plt.tight_layout()
 plt.show()
-for _, name in sorted(ddim) + sorted(euler):
-    print(f"{rows[name]['change']:>16}: {success(name)[0]:5.1f}% ± {success(name)[1]:.1f}, "
+for _, name in [(100, "baseline")] + sorted(ddim) + sorted(euler):
+    print(f"{rows[name]['change'][:24]:>24}: {success(name)[0]:5.1f}% ± {success(name)[1]:.1f}, "
           f"{rows[name]['eval']['latency_ms_batch1']:6.1f} ms")
 
 # %% [markdown]
@@ -229,7 +247,8 @@ if spacing_file.exists():
     for row in spacing_runs["rows"]:
         print(f"  {row['sampler']:>4}-{row['steps']:<3} {row['spacing'] or '':>8}: "
               f"success {100 * row['success_rate']:5.1f}%, score {row['score']:.3f}")
-#
+
+# %% [markdown]
 # ## 6. How many actions per plan?
 
 # %%
@@ -246,6 +265,9 @@ plt.show()
 for name in names:
     if name != "baseline":
         print(versus(name))
+for name in names:
+    print(f"{name:>17}: jump at a new plan {rows[name]['eval']['chunk_jump']:.1f} px, jitter "
+          f"{rows[name]['eval']['jitter']:.2f} px/step²")
 
 # %% [markdown]
 # **Answer.** Executing 8 of the 16 actions (the paper's choice) is best here. 4 is within noise
@@ -271,13 +293,19 @@ axes[1].bar(trained, [rows[n]["eval"]["chunk_jump"] for n in trained], color="ta
 axes[1].set(ylabel="jump (pixels)", title="Jump at a new plan")
 for ax in axes:
     ax.tick_params(axis="x", rotation=30)
+    ax.set_xlabel("variant")
 plt.tight_layout()
 plt.show()
+for name in trained:
+    row = rows[name]["eval"]
+    print(f"{name:>18}: jitter {row['jitter']:.2f} px/step², jump {row['chunk_jump']:.1f} px, "
+          f"score {row['mean_max_reward']:.3f}")
 
 # %% [markdown]
 # **Answer.** Flow matching gives the smoothest actions (the lowest jitter and the smallest jumps
 # between plans); leaving the past action out of the loss the roughest among the trained UNets;
-# the transformer, which has not learned the task at this budget, is the roughest of all.
+# the transformer with the official choices, which has not learned the task at this budget, is
+# the roughest of all.
 # Smoothness does not decide success: flow is the smoothest and its score is lower.
 #
 # ## 8. The preset that came out of it
@@ -340,6 +368,42 @@ for name in ("cpu_preset.json", "cpu_preset_eager.json", "cpu_preset_flow.json")
 # 0.95; LeRobot's image policy, after about 7 hours on a GPU, succeeds in 64%. Flow matching,
 # over the same three seeds, succeeds as often on average but scores lower on every seed:
 # what section 1 found at half the steps holds at the full budget.
+#
+# ## 9. Beyond these rows: what the paper shows on other tasks
+#
+# Some of the paper's lessons need other tasks, other robots or other baselines than one
+# simulated Push-T on a CPU; they are worth knowing before you use Diffusion Policy elsewhere.
+#
+# - **Positions, not velocities.** Push-T's action is a position target (notebook 02, section
+#   1). The paper (Sec. IV-B) finds that Diffusion Policy does consistently better with
+#   position actions than with velocity actions, while most earlier behaviour-cloning
+#   policies did worse with positions. It suggests two reasons: position actions are more
+#   multimodal, which hurts policies that model modes poorly and Diffusion Policy less; and an
+#   error in a position is corrected by the next target, while an error in a velocity is
+#   carried into every later position (notebook 02 prints that drift on the demonstrations).
+# - **A sequence holds one plan.** Predicting 16 actions at once and executing 8 commits the
+#   policy to one way of pushing for 8 steps (section 7 measures the jumps between plans). The
+#   paper's Push-T example: the T can be approached from the left or from the right, and a
+#   policy that samples each step's action on its own can switch between the two at every step
+#   and jitter. The same sequences make it robust to the operators' pauses (idle actions,
+#   notebook 02, section 2), which the paper reports one-step policies getting stuck on.
+# - **Actions conditioned on observations, not modelled with them.** Diffuser (Janner et al.,
+#   2022) denoises states and actions together; Diffusion Policy denoises only the actions
+#   given the observations (Sec. II-C), so the observation is encoded once per plan
+#   (`DiffusionPolicy.predict_action` calls `encode_obs` once, then the network once per
+#   denoising step) and never has to be predicted. That is what makes an image encoder
+#   affordable.
+# - **The action horizon is a trade-off.** The paper's ablation finds 8 best for most tasks it
+#   tried: longer plans stay consistent but react late, shorter ones react fast but switch
+#   plans more often. Section 6 sees the long side here (12 is worse); the short side only as
+#   rougher motion.
+# - **Limitations** (the paper's "Limitations and Future Work"). Diffusion Policy is behaviour
+#   cloning: it needs enough demonstrations and imitates every one of them; the paper suggests
+#   reinforcement learning to use suboptimal and failed ones. It costs more compute and
+#   latency than simpler policies such as an LSTM with a Gaussian mixture; executing several
+#   actions per plan hides part of that, not enough for control at high rates. The remedies it
+#   names are new noise schedules, faster solvers and consistency models (it already acts with
+#   DDIM); flow matching, measured in sections 1 and 5, is one more.
 #
 # ## What we learned
 #
