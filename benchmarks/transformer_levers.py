@@ -1,17 +1,22 @@
 """What lets the transformer learn Push-T at a CPU budget: its conditioning choices, side by side
 over the first epochs of training.
 
-    python benchmarks/transformer_levers.py            # four variants, 5 epochs each (~25 min)
-    python benchmarks/transformer_levers.py --epochs 3 --runs /tmp/levers
+    python benchmarks/transformer_levers.py            # 5 epochs each (~35 min)
+    python benchmarks/transformer_levers.py --epochs 33 --evaluate 200 --only both memory_norm \
+        both_sample --runs runs/transformer_levers_33 --json docs/transformer_levers_33.json
 
 Each variant is the `cpu` preset's transformer (keypoints, 4 layers, width 128, 1.2M
 parameters, lr 5e-4 with 1,000 warm-up steps) with the official model's choices or this
 preset's: causal or full attention, the condition tokens with or without a LayerNorm, weight
 decay 0.1 (the official Push-T value) or 1e-3 (the official block-push value). Same data, seed
-and steps for all, one thread each (so that two can run side by side). Reported per variant: the
-training and validation loss after every epoch, and how much the network's output moves when
-each sample's observations are swapped for another sample's (0: the observations are ignored),
-with the loss it then gets. Writes ``docs/transformer_levers.json``; a finished run is reused.
+and steps for all, one thread each (so that two can run side by side); the preset's UNet with
+the same learning-rate schedule gives the scale. Reported per variant: the training and
+validation loss after every epoch, and how much the network's output moves when each sample's
+observations are swapped for another sample's (0: the observations are ignored), with the loss
+it then gets. With ``--evaluate N`` also the EMA policy's success and score on N test episodes
+(seeds 100000+, legacy resets, 300 steps, DDPM-100). 33 epochs are the `cpu` preset's 22
+minutes of UNet training at the transformer's cost per step. Writes
+``docs/transformer_levers.json``; a finished run (and its evaluation) is reused.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import torch
 import torch.nn.functional as F
 
 from dp_tutorial.dataset import PushTStateDataset, make_dataloader
+from dp_tutorial.evaluate import EvalConfig, evaluate, success_se
 from dp_tutorial.files import atomic_write_json
 from dp_tutorial.policy import DiffusionPolicy
 from dp_tutorial.train import CHECKPOINT, make_config, train
@@ -38,9 +44,13 @@ VARIANTS = {  # name: (what changes, policy fields, training fields)
                     {**OFFICIAL, "memory_norm": True}, {"weight_decay": 1e-3}),
     "full_attention": ("full attention (no causal masks), otherwise official",
                        {**OFFICIAL, "causal_attn": False}, {"weight_decay": 0.1}),
-    "preset": ("full attention, LayerNorm on the condition tokens, weight decay 1e-3 (the cpu "
-               "preset's transformer)", {"causal_attn": False, "memory_norm": True},
-               {"weight_decay": 1e-3}),
+    "both": ("full attention, LayerNorm on the condition tokens, weight decay 1e-3",
+             {"causal_attn": False, "memory_norm": True}, {"weight_decay": 1e-3}),
+    "both_sample": ("as both, predicting the clean actions (sample) instead of the noise",
+                    {"causal_attn": False, "memory_norm": True, "objective": "sample"},
+                    {"weight_decay": 1e-3}),
+    "unet": ("for scale: the cpu preset's UNet over the same epochs and schedule",
+             {"network": "unet"}, {"warmup_steps": 1000}),
 }
 
 
@@ -73,12 +83,30 @@ def observation_use(policy: DiffusionPolicy, batch: dict) -> dict:
             "output_change_obs_swapped": ((out - swapped).norm() / out.norm()).item()}
 
 
+def rollouts(folder: Path, episodes: int) -> dict:
+    """The EMA policy on the test episodes (cached in the run folder: rollouts are slow)."""
+    cache = folder / f"eval_{episodes}.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    metrics = evaluate(DiffusionPolicy.load(folder / CHECKPOINT),
+                       EvalConfig(episodes=episodes, videos=0), progress=False)
+    result = {"episodes": episodes, "success_rate": metrics["success_rate"],
+              "success_se": success_se(metrics["success_rate"], episodes),
+              "mean_max_reward": metrics["mean_max_reward"], "jitter": metrics["jitter"],
+              "chunk_jump": metrics["chunk_jump"],
+              "demo_coverage_rate": metrics["demo_coverage_rate"]}
+    atomic_write_json(cache, result)
+    return result
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--only", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--runs", default=str(ROOT / "runs" / "transformer_levers"))
     parser.add_argument("--json", default=str(ROOT / "docs" / "transformer_levers.json"))
+    parser.add_argument("--evaluate", type=int, default=0, metavar="N",
+                        help="also roll each policy out on N test episodes (default: none)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     dataset = PushTStateDataset(None, obs_type="keypoints")
@@ -93,11 +121,13 @@ def main() -> int:
                       "train_loss": [h["train_loss"] for h in history],
                       "val_loss": [h["val_loss"] for h in history],
                       **observation_use(policy, batch)}
+        if args.evaluate:
+            rows[name]["rollouts"] = rollouts(Path(args.runs) / name, args.evaluate)
         row = rows[name]
         print(f"{name:>15}: train loss {row['train_loss'][-1]:.4f}, val {row['val_loss'][-1]:.4f}; "
               f"swapping the observations moves the output {row['output_change_obs_swapped']:.0%}",
               flush=True)
-        atomic_write_json(json_path, {"command": "python benchmarks/transformer_levers.py",
+        atomic_write_json(json_path, {"command": "python " + " ".join(sys.argv),
                                       "threads": 1, "variants": rows})
     return 0
 

@@ -1,23 +1,28 @@
-"""Opt-in CPU speed-ups for Diffusion Policy: an int8 inference copy of a policy, and a Mish
-that trains faster on CPUs whose torch build has a scalar ``mish`` kernel.
+"""Opt-in CPU speed-ups for Diffusion Policy: a compiled training step for the UNet, an int8
+inference copy of a policy, and a Mish with a faster backward (a composing module: the policy).
 
-Nothing here changes what the policy computes beyond int8 rounding; it exists only for speed
-on one kind of machine (x86 CPUs, fbgemm's int8 kernels). The core files (``unet.py``,
-``policy.py``) never import it. Two entry points:
+Nothing here changes what the policy computes beyond float or int8 rounding; it exists only for
+speed on one kind of machine (CPUs; fbgemm's int8 kernels need x86). The core files
+(``unet.py``, ``policy.py``) never import it. Three entry points:
 
+- ``speed_up_training(policy)``: the UNet trains on time-major activations through one
+  ``torch.compile`` graph, from one flat buffer of its weights (the ``cpu`` preset opts in
+  with ``cpu_speed=True``); the state dict and the reference ``forward`` are unchanged.
 - ``to_int8(policy)``: a copy for batch-1 CPU inference whose UNet runs int8 GEMMs from
-  TorchScript traces, with its FiLM layers precomputed (used by ``evaluate --int8`` and
+  TorchScript traces, with its FiLM layers precomputed (``evaluate --int8`` and
   ``benchmarks/bench_inference.py``; the figures are in ``docs/benchmarks.md``).
-- ``use_fast_mish(module)``: swap every ``nn.Mish`` for :class:`FastMish` in place (the ``cpu``
-  training preset opts in). Mish has no parameters, so checkpoints are the same either way.
+- ``use_fast_mish(module)``: swap every ``nn.Mish`` for :class:`FastMish` in place (the eager
+  path ``benchmarks/bench_train_step.py`` compares against). Mish has no parameters, so
+  checkpoints are the same either way.
 
 Why int8 helps at batch 1: every UNet convolution is then a GEMM with only 4-16 columns (the
 sequence positions), bound by streaming its weights; int8 weights are 4x fewer bytes. The
 quantized kernels are torch's dynamic ``torch.ao`` ones, which torch has deprecated in favour of
 torchao and which exist only on x86 builds: ``int8_available()`` tells.
 
-Read bottom-up: Mish from one exp, the int8 layers, the swap that puts them in, the per-shape
-trace, the UNet with FiLM precomputed, and last the inference policy that ``to_int8`` returns.
+Read bottom-up: Mish from one exp, the compiled time-major training step, the int8 layers, the
+swap that puts them in, the per-shape trace, the UNet with FiLM precomputed, and last the
+inference policy that ``to_int8`` returns.
 """
 
 from __future__ import annotations

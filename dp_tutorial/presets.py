@@ -98,12 +98,6 @@ def make_config(preset: str, obs_type: str, out: str, policy: dict | None = None
     if transformer:  # the official transformer's optimizer: decay on weights only, 0.1
         settings.update(weight_decay=0.1, betas=(0.9, 0.95), cpu_speed=False,
                         warmup_steps=5 if preset == "tiny" else 1000)
-    if transformer and preset == "cpu":
-        # In 33 epochs, not the official 8,000: every action token sees the whole noisy
-        # sequence and all frames, the condition tokens enter at unit scale, and weight decay is
-        # the official block-push value (docs/results.md measures each choice).
-        sizes.update(causal_attn=False, memory_norm=True)
-        settings.update(weight_decay=1e-3, epochs=33)
     if policy.get("objective") == "flow" and "sampler" not in policy:
         sizes.update(sampler="euler", num_inference_steps=10)  # Euler steps of a straight path
     policy_config = PolicyConfig(obs_type=obs_type, **{**sizes, **policy})

@@ -386,15 +386,11 @@ def test_transformer_optimizer_groups_follow_the_official_code(synth):
     assert (paper.lr, paper.warmup_steps, paper.policy.n_layer, paper.policy.n_emb) == \
         (1e-4, 1000, 8, 256)
     assert (paper.policy.causal_attn, paper.policy.memory_norm) == (True, False)
-    # The cpu preset's transformer learns in its budget: full attention, normalized condition
-    # tokens, light decay; each stays one override from the official choice.
-    cpu = make_config("cpu", "keypoints", "x", policy={"network": "transformer"})
-    assert (cpu.policy.causal_attn, cpu.policy.memory_norm, cpu.weight_decay) == \
+    # The other conditioning choices are one override away (benchmarks/transformer_levers.py).
+    other = make_config("cpu", "keypoints", "x", weight_decay=1e-3, policy={
+        "network": "transformer", "causal_attn": False, "memory_norm": True})
+    assert (other.policy.causal_attn, other.policy.memory_norm, other.weight_decay) == \
         (False, True, 1e-3)
-    official = make_config("cpu", "keypoints", "x", weight_decay=0.1, policy={
-        "network": "transformer", "causal_attn": True, "memory_norm": False})
-    assert (official.policy.causal_attn, official.policy.memory_norm, official.weight_decay) == \
-        (True, False, 0.1)
     train(cfg, progress=False)
     saved = torch.load(Path(cfg.out) / "last.pt", weights_only=True)["optimizer"]
     decays = sorted(group["weight_decay"] for group in saved["param_groups"])
