@@ -4,6 +4,7 @@ CPU path (`cpu_speed.speed_up_training`), side by side in one run.
     python benchmarks/bench_train_step.py                 # both paths, the preset's threads
     python benchmarks/bench_train_step.py --threads 1 2   # each thread count
     python benchmarks/bench_train_step.py --busy          # beside a process spinning on one core
+    python benchmarks/bench_train_step.py --net transformer   # the preset's transformer, eager
 
 A step is everything the training loop does per batch: fetch, loss, backward, fused AdamW and
 the EMA update. The paths alternate in rounds (`--rounds` of `--steps` steps each) so that a
@@ -68,10 +69,13 @@ def main() -> None:
     parser.add_argument("--busy", action="store_true",
                         help="run beside a process that keeps one core busy")
     parser.add_argument("--data", help="Push-T store or its folder (default: $DP_TUTORIAL_DATA)")
+    parser.add_argument("--net", choices=("unet", "transformer"), default="unet",
+                        help="unet: both paths; transformer: its eager step alone (it has no "
+                             "compiled path)")
     args = parser.parse_args()
 
     dataset = PushTStateDataset(args.data, obs_type="keypoints")
-    cfg = make_config("cpu", "keypoints", "unused")
+    cfg = make_config("cpu", "keypoints", "unused", policy={"network": args.net})
     neighbour = None
     if args.busy:
         neighbour = multiprocessing.Process(target=_spin, daemon=True)
@@ -85,6 +89,8 @@ def main() -> None:
             torch.set_num_threads(threads)
             paths = [Path("reference (FastMish)", cfg, dataset.stats, fast=False),
                      Path("compiled time-major", cfg, dataset.stats, fast=True)]
+            if args.net == "transformer":
+                paths = [Path("transformer (eager)", cfg, dataset.stats, fast=False)]
             batches = make_dataloader(dataset, cfg.batch_size, seed=0, drop_last=True)
             feed = iter(batches)
             # The same first steps for both (the first compiles): their losses must agree.
@@ -93,7 +99,7 @@ def main() -> None:
                 batch = next(feed)
                 noise, t = paths[0].policy.draw_noise(cfg.batch_size)
                 losses = [p.step(batch, noise, t) for p in paths]
-                worst = max(worst, abs(losses[0] - losses[1]) / abs(losses[0]))
+                worst = max(worst, abs(losses[0] - losses[-1]) / abs(losses[0]))
             times = {p.name: [] for p in paths}
             for _ in range(args.rounds):
                 for path in paths:
@@ -111,8 +117,9 @@ def main() -> None:
                 seconds = statistics.median(times[path.name])
                 print(f"| {threads} | {path.name} | {seconds * 1e3:.1f} | "
                       f"{cfg.batch_size / seconds:,.0f} | {base / seconds:.2f}x |", flush=True)
-            print(f"\n(threads {threads}: the two paths' losses over the same 5 steps differ by "
-                  f"at most {worst:.1e} of the loss)\n")
+            if len(paths) == 2:
+                print(f"\n(threads {threads}: the two paths' losses over the same 5 steps differ "
+                      f"by at most {worst:.1e} of the loss)\n")
     finally:
         if neighbour is not None:
             neighbour.terminate()

@@ -81,17 +81,17 @@ plt.tight_layout()
 plt.show()
 
 # %% [markdown]
-# The masks make the transformer a GPT over the plan, and they cost it dearly when training is
-# short. To remove noise from action step $t$ it helps to see the noisy steps around it, on
-# both sides; with causal self-attention the first steps see almost nothing. The official
-# model also feeds the condition tokens to cross-attention at the small scale of its
-# initialization (no LayerNorm), so the observations start with little influence. The official
-# code trains for thousands of epochs; a CPU run gets a few dozen. The cell prints four
-# variants of the `cpu` preset's 1.2M-parameter transformer over the same first 5 epochs
-# (`python benchmarks/transformer_levers.py`): the validation loss after each, and how much the
-# loss rises when each sample's observations are swapped for another's (how much it uses them).
-# The `cpu` preset's transformer takes the last row: `causal_attn=False, memory_norm=True` and
-# weight decay 1e-3; `--preset paper` keeps the official choices.
+# The masks make the transformer a GPT over the plan, and they slow its training. To remove
+# noise from action step $t$ it helps to see the noisy steps around it, on both sides; with
+# causal self-attention the first steps see almost nothing. The official model also feeds the
+# condition tokens to cross-attention at the small scale of its initialization (no LayerNorm),
+# so the observations start with little influence. The official code trains for thousands of
+# epochs; a CPU run gets a few dozen. The cell prints variants of the `cpu` preset's
+# 1.2M-parameter transformer over the same first 5 epochs (`benchmarks/transformer_levers.py`;
+# `causal_attn` and `memory_norm` are `PolicyConfig` switches): the validation loss after
+# each, and the loss when each sample's observations are swapped for another's (how much it
+# uses them). A lower loss is not yet a better policy: notebook 08, section 2, rolls the
+# longer-trained variants out.
 
 # %%
 levers_file = ROOT / "docs" / "transformer_levers.json"
@@ -219,9 +219,9 @@ plt.show()
 #
 # - The transformer treats each action step as a token; the diffusion step and each observation
 #   frame are condition tokens it cross-attends to; its masks keep action tokens causal.
-# - Those masks are what slows it most in a short training: without them (and with the
-#   condition tokens normalized) its loss falls much faster (section 1); notebook 08 shows what
-#   the trained policy does.
+# - Those masks slow its training most: without them (and with the condition tokens
+#   normalized) its loss falls much faster (section 1); whether it then acts better is
+#   notebook 08's question.
 # - At the official Push-T settings it is much smaller than the paper's UNet, and every stage
 #   keeps the shape `(B, tokens, width)`.
 # - The objective is what the network regresses: the noise, the clean actions, or the velocity

@@ -122,23 +122,24 @@ for name in ("baseline", "transformer"):
 
 # %% [markdown]
 # **Answer.** With the official model's choices the transformer is far behind at this budget:
-# a few percent of successes against about half, with the same number of parameters. The
-# reason is its set-up for a long training, not the architecture: notebook 07 (section 1)
-# measured that its causal masks, and the small scale at which its condition tokens enter,
-# slow its first epochs most. The `cpu` preset's transformer drops the masks, normalizes the
-# condition tokens and decays its weights less; trained for the preset's time (fewer epochs
-# than the UNet, since each of its steps costs more: the cell above prints both speeds), it
-# acts as the cell below prints. **How sure:** the official row's gap is many standard errors; the preset's
-# transformer is one or two training seeds, each over 200 episodes.
+# a few percent of successes against about half, with the same number of parameters.
+# Notebook 07 (section 1) found what slows its first epochs most: the causal masks, and the
+# small scale at which its condition tokens enter. The cell below trains those variants for
+# the time the UNet trains (fewer epochs, since each of the transformer's steps costs more:
+# the cell above prints both speeds) and rolls them out: what their loss and their success
+# say together is the answer. **How sure:** the official row's gap is many standard errors;
+# each variant below is one training run over 200 episodes.
 
 # %%
-transformer_file = ROOT / "docs" / "cpu_preset_transformer.json"
-if transformer_file.is_file():
-    tuned = json.loads(transformer_file.read_text())
-    print(f"{tuned['change']}  ({tuned['command']})")
-    for run in tuned["runs"]:
-        print(f"  seed {run['seed']}: success {100 * run['success_rate']:.1f}% "
-              f"± {100 * run['success_se']:.1f}, score {run['mean_max_reward']:.3f}")
+longer_file = ROOT / "docs" / "transformer_levers_33.json"
+if longer_file.is_file():
+    longer = json.loads(longer_file.read_text())
+    print(longer["command"])
+    for name, row in longer["variants"].items():
+        done = row["rollouts"]
+        print(f"{name:>12}: {row['epochs']} epochs, validation loss {row['val_loss'][-1]:.4f}; "
+              f"success {100 * done['success_rate']:.1f}% ± {100 * done['success_se']:.1f}, "
+              f"score {done['mean_max_reward']:.3f}  ({row['change']})")
 
 # %% [markdown]
 # ## 3. Should the loss cover the past action?
