@@ -70,17 +70,26 @@ def train_variant(name: str, folder: Path, epochs: int) -> list[dict]:
 @torch.no_grad()
 def observation_use(policy: DiffusionPolicy, batch: dict) -> dict:
     """The EMA network's loss on one batch, and with each sample's observations swapped for the
-    next sample's: how far the output moves (relative) and the loss it then gets."""
+    next sample's: how far the output moves (relative) and the loss it then gets; then the
+    loss at a few fixed diffusion steps k (small k: little noise left to find)."""
     policy.eval()
     torch.manual_seed(0)
     noise, t = policy.draw_noise(len(batch["action"]))
-    noisy = policy.noise_scheduler.add_noise(batch["action"], noise, t)
     cond = policy.encode_obs({"obs": batch["obs"][:, : policy.config.obs_horizon]})
-    out = policy.noise_pred_net(noisy, t, global_cond=cond)
-    swapped = policy.noise_pred_net(noisy, t, global_cond=cond.roll(1, dims=0))
-    return {"loss": F.mse_loss(out, noise).item(),
-            "loss_obs_swapped": F.mse_loss(swapped, noise).item(),
-            "output_change_obs_swapped": ((out - swapped).norm() / out.norm()).item()}
+
+    def losses(steps: torch.Tensor) -> tuple[float, float, float]:
+        noisy = policy.noise_scheduler.add_noise(batch["action"], noise, steps)
+        target = noise if policy.config.objective == "epsilon" else batch["action"]
+        out = policy.noise_pred_net(noisy, steps, global_cond=cond)
+        swapped = policy.noise_pred_net(noisy, steps, global_cond=cond.roll(1, dims=0))
+        return (F.mse_loss(out, target).item(), F.mse_loss(swapped, target).item(),
+                ((out - swapped).norm() / out.norm()).item())
+
+    loss, loss_swapped, change = losses(t)
+    by_step = {k: losses(torch.full_like(t, k))[:2] for k in (2, 10, 30, 60, 90)}
+    return {"loss": loss, "loss_obs_swapped": loss_swapped, "output_change_obs_swapped": change,
+            "loss_by_step": {str(k): v[0] for k, v in by_step.items()},
+            "loss_by_step_obs_swapped": {str(k): v[1] for k, v in by_step.items()}}
 
 
 def rollouts(folder: Path, episodes: int) -> dict:
@@ -105,6 +114,9 @@ def main() -> int:
     parser.add_argument("--only", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--runs", default=str(ROOT / "runs" / "transformer_levers"))
     parser.add_argument("--json", default=str(ROOT / "docs" / "transformer_levers.json"))
+    parser.add_argument("--reference", metavar="CKPT",
+                        help="a trained checkpoint (e.g. runs/cpu/last.pt, the preset's UNet) "
+                             "to measure the same way, for scale")
     parser.add_argument("--evaluate", type=int, default=0, metavar="N",
                         help="also roll each policy out on N test episodes (default: none)")
     args = parser.parse_args()
@@ -129,6 +141,11 @@ def main() -> int:
               flush=True)
         atomic_write_json(json_path, {"command": "python " + " ".join(sys.argv),
                                       "threads": 1, "variants": rows})
+    if args.reference:
+        summary = json.loads(json_path.read_text())
+        summary["reference"] = {"checkpoint": args.reference, **observation_use(
+            DiffusionPolicy.load(args.reference), batch)}
+        atomic_write_json(json_path, summary)
     return 0
 
 
