@@ -64,13 +64,14 @@ VARIANTS = {
     "flow": Variant("objective", "flow matching, Euler-10", policy={"objective": "flow"}),
     "sample": Variant("objective", "predict x0 (sample), DDPM-100", policy={"objective": "sample"}),
     # The network.
-    # The transformer as the official code sets it up (the cpu preset's own drops the masks and
-    # normalizes the condition tokens: benchmarks/transformer_levers.py).
+    # The transformer as the official code sets it up (the cpu preset's own predicts the clean
+    # actions without masks: benchmarks/transformer_levers.py).
     "transformer": Variant("network", "transformer, official choices (causal masks, condition "
                            "tokens without LayerNorm, weight decay 0.1; 4 layers, width 128, "
                            "1.2M parameters)",
-                           policy={"network": "transformer", "causal_attn": True,
-                                   "memory_norm": False}, training={"weight_decay": 0.1}),
+                           policy={"network": "transformer", "objective": "epsilon",
+                                   "causal_attn": True, "memory_norm": False},
+                           training={"weight_decay": 0.1}),
     # The past action in the loss.
     "loss_from_current": Variant("past action", "loss from the current step on (past action "
                                  "left out)", policy={"past_action_loss": False}),

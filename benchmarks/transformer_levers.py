@@ -5,17 +5,17 @@ over the first epochs of training.
     python benchmarks/transformer_levers.py --epochs 33 --evaluate 200 --only both memory_norm \
         both_sample --runs runs/transformer_levers_33 --json docs/transformer_levers_33.json
 
-Each variant is the `cpu` preset's transformer (keypoints, 4 layers, width 128, 1.2M
-parameters, lr 5e-4 with 1,000 warm-up steps) with the official model's choices or this
-preset's: causal or full attention, the condition tokens with or without a LayerNorm, weight
-decay 0.1 (the official Push-T value) or 1e-3 (the official block-push value). Same data, seed
-and steps for all, one thread each (so that two can run side by side); the preset's UNet with
-the same learning-rate schedule gives the scale. Reported per variant: the training and
-validation loss after every epoch, and how much the network's output moves when each sample's
-observations are swapped for another sample's (0: the observations are ignored), with the loss
-it then gets. With ``--evaluate N`` also the EMA policy's success and score on N test episodes
-(seeds 100000+, legacy resets, 300 steps, DDPM-100). 33 epochs are the `cpu` preset's 22
-minutes of UNet training at the transformer's cost per step. Writes
+Each variant is a transformer of the `cpu` preset's size (keypoints, 4 layers, width 128, 1.2M
+parameters, lr 5e-4 with 1,000 warm-up steps) with the official model's choices or others:
+causal or full attention, the condition tokens with or without a LayerNorm, the noise or the
+clean actions as the target, weight decay 0.1 (the official Push-T value) or 1e-3 (the official
+block-push value). Same data, seed and steps for all, one thread each (so that two can run side
+by side); the preset's UNet with the same learning-rate schedule gives the scale. Reported per
+variant: the training and validation loss after every epoch, and how much the network's output
+moves when each sample's observations are swapped for another sample's (0: the observations are
+ignored), with the loss it then gets. With ``--evaluate N`` also the EMA policy's success and
+score on N test episodes (seeds 100000+, legacy resets, 300 steps, DDPM-100). 33 epochs are the
+`cpu` preset's 22 minutes of UNet training at the transformer's cost per step. Writes
 ``docs/transformer_levers.json``; a finished run (and its evaluation) is reused.
 """
 
@@ -36,7 +36,7 @@ from dp_tutorial.policy import DiffusionPolicy
 from dp_tutorial.train import CHECKPOINT, make_config, train
 
 ROOT = Path(__file__).resolve().parents[1]
-OFFICIAL = {"causal_attn": True, "memory_norm": False}
+OFFICIAL = {"objective": "epsilon", "causal_attn": True, "memory_norm": False}
 VARIANTS = {  # name: (what changes, policy fields, training fields)
     "official": ("the official choices: causal attention, no LayerNorm on the condition tokens, "
                  "weight decay 0.1", OFFICIAL, {"weight_decay": 0.1}),
@@ -45,8 +45,10 @@ VARIANTS = {  # name: (what changes, policy fields, training fields)
     "full_attention": ("full attention (no causal masks), otherwise official",
                        {**OFFICIAL, "causal_attn": False}, {"weight_decay": 0.1}),
     "both": ("full attention, LayerNorm on the condition tokens, weight decay 1e-3",
-             {"causal_attn": False, "memory_norm": True}, {"weight_decay": 1e-3}),
-    "both_sample": ("as both, predicting the clean actions (sample) instead of the noise",
+             {"objective": "epsilon", "causal_attn": False, "memory_norm": True},
+             {"weight_decay": 1e-3}),
+    "both_sample": ("as both, predicting the clean actions (sample) instead of the noise: the "
+                    "cpu preset's transformer",
                     {"causal_attn": False, "memory_norm": True, "objective": "sample"},
                     {"weight_decay": 1e-3}),
     "unet": ("for scale: the cpu preset's UNet over the same epochs and schedule",

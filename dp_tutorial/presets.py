@@ -98,7 +98,13 @@ def make_config(preset: str, obs_type: str, out: str, policy: dict | None = None
     if transformer:  # the official transformer's optimizer: decay on weights only, 0.1
         settings.update(weight_decay=0.1, betas=(0.9, 0.95), cpu_speed=False,
                         warmup_steps=5 if preset == "tiny" else 1000)
-    if policy.get("objective") == "flow" and "sampler" not in policy:
+    if transformer and preset == "cpu":
+        # In the UNet's time (33 epochs here, thousands officially) the transformer learns to
+        # act only when it predicts the clean actions, sees the whole noisy sequence and reads
+        # normalized condition tokens (docs/results.md); each stays one override away.
+        sizes.update(objective="sample", causal_attn=False, memory_norm=True)
+        settings.update(weight_decay=1e-3, epochs=33)
+    if {**sizes, **policy}.get("objective") == "flow" and "sampler" not in policy:
         sizes.update(sampler="euler", num_inference_steps=10)  # Euler steps of a straight path
     policy_config = PolicyConfig(obs_type=obs_type, **{**sizes, **policy})
     return TrainConfig(out=out, obs_type=obs_type, preset=preset, policy=policy_config,

@@ -91,7 +91,9 @@ plt.show()
 # `causal_attn` and `memory_norm` are `PolicyConfig` switches): the validation loss after
 # each, and the loss when each sample's observations are swapped for another's (how much it
 # uses them). A lower loss is not yet a better policy: notebook 08, section 2, rolls the
-# longer-trained variants out.
+# longer-trained variants out, and the `cpu` preset's transformer (`--net transformer`) is the
+# one that acted best there: no masks, normalized condition tokens, and the clean actions as
+# its target (section 3).
 
 # %%
 levers_file = ROOT / "docs" / "transformer_levers.json"
@@ -220,8 +222,8 @@ plt.show()
 # - The transformer treats each action step as a token; the diffusion step and each observation
 #   frame are condition tokens it cross-attends to; its masks keep action tokens causal.
 # - Those masks slow its training most: without them (and with the condition tokens
-#   normalized) its loss falls much faster (section 1); whether it then acts better is
-#   notebook 08's question.
+#   normalized) its loss falls much faster (section 1). That alone does not make it act
+#   (notebook 08); predicting the clean actions does.
 # - At the official Push-T settings it is much smaller than the paper's UNet, and every stage
 #   keeps the shape `(B, tokens, width)`.
 # - The objective is what the network regresses: the noise, the clean actions, or the velocity

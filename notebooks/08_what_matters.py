@@ -124,11 +124,16 @@ for name in ("baseline", "transformer"):
 # **Answer.** With the official model's choices the transformer is far behind at this budget:
 # a few percent of successes against about half, with the same number of parameters.
 # Notebook 07 (section 1) found what slows its first epochs most: the causal masks, and the
-# small scale at which its condition tokens enter. The cell below trains those variants for
-# the time the UNet trains (fewer epochs, since each of the transformer's steps costs more:
-# the cell above prints both speeds) and rolls them out: what their loss and their success
-# say together is the answer. **How sure:** the official row's gap is many standard errors;
-# each variant below is one training run over 200 episodes.
+# small scale at which its condition tokens enter. The cell below prints three variants
+# trained for about the UNet's time (33 epochs: each of the transformer's steps costs more, as
+# the cell above prints) and rolled out. Without the masks the noise loss is lowest, and the
+# policy never succeeds; predicting the clean actions instead of the noise (the `sample`
+# objective of section 1) is what makes the transformer act, and that is what the `cpu`
+# preset's transformer trains. Its loss is an error in the clean actions, so it is not
+# comparable with the other two. What tracks success is how much each relies on the
+# observations (`docs/results.md` measures it). It is still far behind the UNet.
+# **How sure:** the official row's gap is many standard errors; each variant below is one
+# training run over 200 episodes, and the gaps between them are several standard errors.
 
 # %%
 longer_file = ROOT / "docs" / "transformer_levers_33.json"
@@ -417,7 +422,8 @@ for name in ("cpu_preset.json", "cpu_preset_eager.json", "cpu_preset_flow.json")
 # - Fewer denoising steps are not free for a noise-predicting network: DDIM-10 loses nearly half
 #   of the successes of DDPM-100 here. Latency is better bought with flow, or with the optional
 #   int8 copy (`docs/benchmarks.md`).
-# - At 42 epochs the 1.2M-parameter transformer did not learn the task; whether longer
-#   training or tuning fixes it was not measured here.
+# - With the official choices the 1.2M-parameter transformer did not learn the task at this
+#   budget; without its masks and predicting the clean actions it acts, still well below the
+#   UNet. A lower training loss did not mean a better transformer policy.
 # - One run is not a result: with 200 episodes a success rate is known to about 3.5 points, and
 #   another training seed moves it by more than that.

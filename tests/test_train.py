@@ -386,11 +386,19 @@ def test_transformer_optimizer_groups_follow_the_official_code(synth):
     assert (paper.lr, paper.warmup_steps, paper.policy.n_layer, paper.policy.n_emb) == \
         (1e-4, 1000, 8, 256)
     assert (paper.policy.causal_attn, paper.policy.memory_norm) == (True, False)
-    # The other conditioning choices are one override away (benchmarks/transformer_levers.py).
-    other = make_config("cpu", "keypoints", "x", weight_decay=1e-3, policy={
-        "network": "transformer", "causal_attn": False, "memory_norm": True})
-    assert (other.policy.causal_attn, other.policy.memory_norm, other.weight_decay) == \
-        (False, True, 1e-3)
+    # The cpu preset's transformer acts in its budget: clean actions, no masks, normalized
+    # condition tokens, light decay; the official choices stay one override away.
+    cpu = make_config("cpu", "keypoints", "x", policy={"network": "transformer"})
+    assert (cpu.policy.objective, cpu.policy.causal_attn, cpu.policy.memory_norm,
+            cpu.weight_decay, cpu.epochs) == ("sample", False, True, 1e-3, 33)
+    official = make_config("cpu", "keypoints", "x", weight_decay=0.1, policy={
+        "network": "transformer", "objective": "epsilon", "causal_attn": True,
+        "memory_norm": False})
+    assert (official.policy.objective, official.policy.causal_attn, official.policy.memory_norm,
+            official.weight_decay) == ("epsilon", True, False, 0.1)
+    flow = make_config("cpu", "keypoints", "x", policy={"network": "transformer",
+                                                        "objective": "flow"})
+    assert (flow.policy.objective, flow.policy.sampler) == ("flow", "euler")
     train(cfg, progress=False)
     saved = torch.load(Path(cfg.out) / "last.pt", weights_only=True)["optimizer"]
     decays = sorted(group["weight_decay"] for group in saved["param_groups"])
