@@ -99,9 +99,9 @@ def make_config(preset: str, obs_type: str, out: str, policy: dict | None = None
         settings.update(weight_decay=0.1, betas=(0.9, 0.95), cpu_speed=False,
                         warmup_steps=5 if preset == "tiny" else 1000)
     if transformer and preset == "cpu":
-        # In the UNet's time (33 epochs here, thousands officially) the transformer learns to
-        # act only when it predicts the clean actions, sees the whole noisy sequence and reads
-        # normalized condition tokens (docs/results.md); each stays one override away.
+        # In about the UNet's time (33 epochs here, thousands officially) the variant that acted
+        # best predicts the clean actions, sees the whole noisy sequence and reads normalized
+        # condition tokens (docs/results.md); each stays one override away.
         sizes.update(objective="sample", causal_attn=False, memory_norm=True)
         settings.update(weight_decay=1e-3, epochs=33)
     if {**sizes, **policy}.get("objective") == "flow" and "sampler" not in policy:

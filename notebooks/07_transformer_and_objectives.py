@@ -93,7 +93,7 @@ plt.show()
 # uses them). A lower loss is not yet a better policy: notebook 08, section 2, rolls the
 # longer-trained variants out, and the `cpu` preset's transformer (`--net transformer`) is the
 # one that acted best there: no masks, normalized condition tokens, and the clean actions as
-# its target (section 3).
+# its target (section 3 below).
 
 # %%
 levers_file = ROOT / "docs" / "transformer_levers.json"
@@ -102,8 +102,9 @@ if levers_file.is_file():
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for name, row in levers.items():
         ax.plot(range(1, row["epochs"] + 1), row["val_loss"], "o-", label=name)
-        print(f"{name:>15}: validation loss {row['val_loss'][-1]:.4f}; with other samples' "
-              f"observations {row['loss_obs_swapped']:.4f}  ({row['change']})")
+        print(f"{name:>15}: validation loss {row['val_loss'][-1]:.4f}; on one batch "
+              f"{row['loss']:.4f}, with other samples' observations "
+              f"{row['loss_obs_swapped']:.4f}  ({row['change']})")
     ax.set(xlabel="epoch (371 optimizer steps each)", ylabel="validation loss (MSE of the noise)",
            title="The transformer's first epochs, four ways", yscale="log")
     ax.legend()
@@ -222,8 +223,9 @@ plt.show()
 # - The transformer treats each action step as a token; the diffusion step and each observation
 #   frame are condition tokens it cross-attends to; its masks keep action tokens causal.
 # - Those masks slow its training most: without them (and with the condition tokens
-#   normalized) its loss falls much faster (section 1). That alone does not make it act
-#   (notebook 08); predicting the clean actions does.
+#   normalized) its loss falls much faster (section 1). A lower loss alone did not make it
+#   act (notebook 08); of the variants tried, the one that also predicts the clean actions
+#   acted best.
 # - At the official Push-T settings it is much smaller than the paper's UNet, and every stage
 #   keeps the shape `(B, tokens, width)`.
 # - The objective is what the network regresses: the noise, the clean actions, or the velocity

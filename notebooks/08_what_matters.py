@@ -126,14 +126,15 @@ for name in ("baseline", "transformer"):
 # Notebook 07 (section 1) found what slows its first epochs most: the causal masks, and the
 # small scale at which its condition tokens enter. The cell below prints three variants
 # trained for about the UNet's time (33 epochs: each of the transformer's steps costs more, as
-# the cell above prints) and rolled out. Without the masks the noise loss is lowest, and the
-# policy never succeeds; predicting the clean actions instead of the noise (the `sample`
-# objective of section 1) is what makes the transformer act, and that is what the `cpu`
-# preset's transformer trains. Its loss is an error in the clean actions, so it is not
-# comparable with the other two. What tracks success is how much each relies on the
-# observations (`docs/results.md` measures it). It is still far behind the UNet.
-# **How sure:** the official row's gap is many standard errors; each variant below is one
-# training run over 200 episodes, and the gaps between them are several standard errors.
+# the cell above prints) and rolled out. Of the two that predict the noise, the one without
+# masks has the lower loss and never succeeds; predicting the clean actions instead (the
+# `sample` objective of section 1) made it act best, and that is what the `cpu` preset's
+# transformer trains. Its loss is an error in the clean actions, not comparable with the noise
+# losses. What tracks success is how much each relies on the observations: the cell prints
+# how many times its loss at k = 10 grows when each sample gets another sample's
+# observations. It is still far behind the UNet. **How sure:** the official row's gap is many
+# standard errors; each variant below is one training run over 200 episodes, and the gaps
+# between them are three to four standard errors of the difference.
 
 # %%
 longer_file = ROOT / "docs" / "transformer_levers_33.json"
@@ -142,9 +143,17 @@ if longer_file.is_file():
     print(longer["command"])
     for name, row in longer["variants"].items():
         done = row["rollouts"]
-        print(f"{name:>12}: {row['epochs']} epochs, validation loss {row['val_loss'][-1]:.4f}; "
-              f"success {100 * done['success_rate']:.1f}% ± {100 * done['success_se']:.1f}, "
-              f"score {done['mean_max_reward']:.3f}  ({row['change']})")
+        target = "clean actions" if name.endswith("sample") else "noise"
+        reliance = row["loss_by_step_obs_swapped"]["10"] / row["loss_by_step"]["10"]
+        print(f"{name:>12}: {row['epochs']} epochs, validation loss ({target}) "
+              f"{row['val_loss'][-1]:.4f}; other observations x{reliance:.0f} the loss at "
+              f"k = 10; success {100 * done['success_rate']:.1f}% ± "
+              f"{100 * done['success_se']:.1f}, score {done['mean_max_reward']:.3f}")
+        print(f"{'':>14}({row['change']})")
+    reference = longer["reference"]
+    print(f"{'the UNet':>12}: other observations x"
+          f"{reference['loss_by_step_obs_swapped']['10'] / reference['loss_by_step']['10']:.0f}"
+          " the loss at k = 10")
 
 # %% [markdown]
 # ## 3. Should the loss cover the past action?
@@ -415,7 +424,7 @@ for name in ("cpu_preset.json", "cpu_preset_eager.json", "cpu_preset_flow.json")
 #
 # - The paper's choices hold up at a small budget: predict the noise and sample with DDPM's
 #   100 steps, keep the past action in the loss, act with the EMA, execute 8 of 16 actions, use
-#   the CNN.
+#   the CNN. (The transformer did better predicting the clean actions.)
 # - Training steps matter most. Doubling them gave the largest gain of any change measured.
 # - Flow matching succeeds as often, acts ten times faster (10 Euler steps) and more smoothly,
 #   but fails worse when it fails: a lower score.
