@@ -87,10 +87,11 @@ def main() -> None:
         print("|---|---|---|---|---|")
         for threads in args.threads:
             torch.set_num_threads(threads)
-            paths = [Path("reference (FastMish)", cfg, dataset.stats, fast=False),
-                     Path("compiled time-major", cfg, dataset.stats, fast=True)]
             if args.net == "transformer":
                 paths = [Path("transformer (eager)", cfg, dataset.stats, fast=False)]
+            else:
+                paths = [Path("reference (FastMish)", cfg, dataset.stats, fast=False),
+                         Path("compiled time-major", cfg, dataset.stats, fast=True)]
             batches = make_dataloader(dataset, cfg.batch_size, seed=0, drop_last=True)
             feed = iter(batches)
             # The same first steps for both (the first compiles): their losses must agree.

@@ -63,13 +63,14 @@ def main() -> int:
     parser.add_argument("--net", choices=("unet", "transformer"),
                         help="train the preset with this noise network instead of its UNet")
     args = parser.parse_args()
-    suffix = "".join(f"_{value}" for value in (args.objective, args.net) if value)
+    changed = {flag: value for flag, value in (("objective", args.objective), ("net", args.net))
+               if value}  # the flags given, as the file names and the command record them
+    suffix = "".join(f"_{value}" for value in changed.values())
     json_path = Path(args.json or ROOT / "docs" / f"cpu_preset{suffix}.json")
     runs_root = Path(args.runs or ROOT / "runs" / f"preset{suffix}")
     summary = json.loads(json_path.read_text()) if json_path.is_file() else {"runs": []}
     runs = {run["seed"]: run for run in summary["runs"]}
-    overrides = {key: value for key, value in (("objective", args.objective),
-                                               ("network", args.net)) if value}
+    overrides = {"network" if flag == "net" else flag: value for flag, value in changed.items()}
     cfg = make_config("cpu", "keypoints", "unused", policy=overrides)
     for seed in args.seeds:
         folder = runs_root / f"seed_{seed}"
@@ -93,8 +94,7 @@ def main() -> int:
         pcfg = cfg.policy
         summary = {
             "command": "python benchmarks/preset_seeds.py" + "".join(
-                f" --{flag} {value}" for flag, value in (("objective", args.objective),
-                                                         ("net", args.net)) if value),
+                f" --{flag} {value}" for flag, value in changed.items()),
             "change": f"{pcfg.network}, {pcfg.objective}, {cfg.epochs} epochs, "
                       f"{pcfg.sampler}-{pcfg.num_inference_steps}",
             "runs": done,

@@ -14,8 +14,9 @@ by side); the preset's UNet with the same learning-rate schedule gives the scale
 variant: the training and validation loss after every epoch, and how much the network's output
 moves when each sample's observations are swapped for another sample's (0: the observations are
 ignored), with the loss it then gets. With ``--evaluate N`` also the EMA policy's success and
-score on N test episodes (seeds 100000+, legacy resets, 300 steps, DDPM-100). 33 epochs are the
-`cpu` preset's 22 minutes of UNet training at the transformer's cost per step. Writes
+score on N test episodes (seeds 100000+, legacy resets, 300 steps, DDPM-100). 33 epochs (12,243
+steps) are about as long as the `cpu` preset's UNet trains, at the transformer's cost per step
+(``bench_train_step.py --net transformer``; docs/results.md has both). Writes
 ``docs/transformer_levers.json``; a finished run (and its evaluation) is reused.
 """
 

@@ -134,10 +134,10 @@ plt.show()
 # predicts a whole sequence sees the pause inside a longer motion. The cell counts them.
 
 # %%
-moves = np.concatenate([np.linalg.norm(np.diff(action[s:e], axis=0), axis=1)
-                        for s, e in zip(starts, ends, strict=True)])  # within episodes only
-paused = [np.any(np.linalg.norm(np.diff(action[s:e], axis=0), axis=1) == 0)
-          for s, e in zip(starts, ends, strict=True)]
+per_episode = [np.linalg.norm(np.diff(action[s:e], axis=0), axis=1)  # within episodes only
+               for s, e in zip(starts, ends, strict=True)]
+moves = np.concatenate(per_episode)  # px moved by each step's action
+paused = [np.any(m == 0) for m in per_episode]
 print(f"idle actions: {np.mean(moves == 0):.1%} of steps ({np.sum(moves == 0)} of "
       f"{len(moves)}) repeat the previous action exactly; {sum(paused)} of {len(paused)} "
       "episodes pause at least once")
