@@ -231,9 +231,11 @@ def speed_up_training(policy: nn.Module) -> list[nn.Parameter]:
 
     The UNet's parameters become views of that buffer (frozen: it is what learns), so the state
     dict, the reference ``forward`` and the computed function are unchanged. Returns what to
-    optimize: the flat buffer, then any other trainable parameter of ``policy``.
+    optimize: the flat buffer, then every other parameter of ``policy`` (an image encoder's),
+    the same list for a frozen copy (the EMA's), so that the EMA can copy into it.
     """
     unets = [m for m in policy.modules() if type(m) is ConditionalUnet1D]
+    in_unets = {id(p) for unet in unets for p in unet.parameters()}
     for unet in unets:
         names, params = zip(*unet.named_parameters(), strict=True)
         flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in params]))
@@ -244,7 +246,7 @@ def speed_up_training(policy: nn.Module) -> list[nn.Parameter]:
         unet.__class__ = _TrainingUnet  # as torch.nn.utils.parametrize does
         unet._flat = [flat]  # in a list: not registered, so the state dict keeps its keys
         unet._layout = (names, [p.shape for p in params], [p.numel() for p in params])
-    rest = [p for p in policy.parameters() if p.requires_grad]
+    rest = [p for p in policy.parameters() if id(p) not in in_unets]
     return [unet._flat[0] for unet in unets] + rest
 
 
