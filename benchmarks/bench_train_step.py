@@ -5,12 +5,15 @@ CPU path (`cpu_speed.speed_up_training`), side by side in one run.
     python benchmarks/bench_train_step.py --threads 1 2   # each thread count
     python benchmarks/bench_train_step.py --busy          # beside a process spinning on one core
     python benchmarks/bench_train_step.py --net transformer   # the preset's transformer, eager
+    python benchmarks/bench_train_step.py --obs image --rounds 3 --steps 5
+        # the image preset's small encoder against the paper-size one (both compiled UNets)
 
 A step is everything the training loop does per batch: fetch, loss, backward, fused AdamW and
 the EMA update. The paths alternate in rounds (`--rounds` of `--steps` steps each) so that a
 machine whose speed drifts affects both alike; each path's figure is its median round. Before
 timing, both paths take the same first steps on the same batches and noise, and the largest
-difference of their losses is printed (float rounding only: the same function is computed).
+difference of their losses is printed (float rounding only: the same function is computed;
+with ``--obs image`` the two are different encoders, so no difference is printed).
 """
 
 import argparse
@@ -22,7 +25,7 @@ import torch
 from diffusers.training_utils import EMAModel
 
 from dp_tutorial.cpu_speed import speed_up_training, use_fast_mish
-from dp_tutorial.dataset import PushTStateDataset, make_dataloader
+from dp_tutorial.dataset import PushTImageDataset, PushTStateDataset, make_dataloader
 from dp_tutorial.policy import DiffusionPolicy
 from dp_tutorial.train import make_config
 
@@ -72,10 +75,18 @@ def main() -> None:
     parser.add_argument("--net", choices=("unet", "transformer"), default="unet",
                         help="unet: both paths; transformer: its eager step alone (it has no "
                              "compiled path)")
+    parser.add_argument("--obs", choices=("keypoints", "image"), default="keypoints",
+                        help="image: the preset's small encoder against the paper-size one")
     args = parser.parse_args()
 
-    dataset = PushTStateDataset(args.data, obs_type="keypoints")
-    cfg = make_config("cpu", "keypoints", "unused", policy={"network": args.net})
+    if args.obs == "image":  # frames as training hands them on: uint8
+        dataset = PushTImageDataset(args.data, image_dtype=torch.uint8)
+        cfg = make_config("cpu", "image", "unused")
+        paper_size = make_config("cpu", "image", "unused", policy={
+            "vision_stages": 4, "vision_downsample": 1, "crop_shape": (84, 84)})
+    else:
+        dataset = PushTStateDataset(args.data, obs_type="keypoints")
+        cfg = make_config("cpu", "keypoints", "unused", policy={"network": args.net})
     neighbour = None
     if args.busy:
         neighbour = multiprocessing.Process(target=_spin, daemon=True)
@@ -87,7 +98,12 @@ def main() -> None:
         print("|---|---|---|---|---|")
         for threads in args.threads:
             torch.set_num_threads(threads)
-            if args.net == "transformer":
+            if args.obs == "image":
+                paths = [Path("paper-size encoder (84 px, 4 stages)", paper_size, dataset.stats,
+                              fast=True),
+                         Path("preset encoder (42 px, stem + layer1)", cfg, dataset.stats,
+                              fast=True)]
+            elif args.net == "transformer":
                 paths = [Path("transformer (eager)", cfg, dataset.stats, fast=False)]
             else:
                 paths = [Path("reference (FastMish)", cfg, dataset.stats, fast=False),
@@ -118,7 +134,7 @@ def main() -> None:
                 seconds = statistics.median(times[path.name])
                 print(f"| {threads} | {path.name} | {seconds * 1e3:.1f} | "
                       f"{cfg.batch_size / seconds:,.0f} | {base / seconds:.2f}x |", flush=True)
-            if len(paths) == 2:
+            if len(paths) == 2 and args.obs != "image":
                 print(f"\n(threads {threads}: the two paths' losses over the same 5 steps differ "
                       f"by at most {worst:.1e} of the loss)\n")
     finally:

@@ -89,6 +89,8 @@ class PolicyConfig:
     vision_backbone: str = "resnet18"  # the paper's trunk
     vision_pool: str = "avg"  # "avg" matches the Colab weights; "spatial_softmax" the paper
     num_keypoints: int = 32  # spatial-softmax keypoints (paper's robomimic default)
+    vision_stages: int = 4  # ResNet stages kept (4: the whole trunk; fewer need spatial softmax)
+    vision_downsample: int = 1  # average n x n pixel blocks first (2: the trunk sees 48x48)
     crop_shape: tuple[int, int] | None = None  # e.g. (84, 84): random crop in train, centre in eval
     image_shape: tuple[int, int, int] = (3, 96, 96)  # (C, H, W) of env and dataset frames
 
@@ -115,6 +117,12 @@ class PolicyConfig:
                                                 or self.n_emb % self.n_head):
             raise ValueError(f"transformer width n_emb={self.n_emb} must be a positive multiple "
                              f"of n_head={self.n_head}")
+        if self.obs_type == "image" and not (
+                self.vision_stages in (1, 2, 3, 4) and self.vision_downsample >= 1
+                and (self.vision_stages == 4 or self.vision_pool == "spatial_softmax")):
+            raise ValueError(f"vision_stages={self.vision_stages} (expected 1-4; below 4 only "
+                             f"with vision_pool='spatial_softmax', got {self.vision_pool!r}), "
+                             f"vision_downsample={self.vision_downsample} (expected >= 1)")
         halvings = len(self.down_dims) - 1
         if self.network == "unet" and self.pred_horizon % 2**halvings:
             raise ValueError(f"pred_horizon={self.pred_horizon} must be divisible by "
@@ -169,7 +177,8 @@ def build_obs_encoder(config: PolicyConfig) -> tuple[nn.Module | None, int]:
         return None, LOW_DIM_SIZES[config.obs_type]
     encoder = ImageEncoder(name=config.vision_backbone, pool=config.vision_pool,
                            num_keypoints=config.num_keypoints, crop_shape=config.crop_shape,
-                           input_shape=config.image_shape)
+                           input_shape=config.image_shape, stages=config.vision_stages,
+                           downsample=config.vision_downsample)
     return encoder, encoder.out_dim + 2  # image features + agent (x, y)
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from dp_tutorial.policy import OBS_TYPES, PolicyConfig
 
 PRESETS = ("tiny", "cpu", "paper")
+IMAGE_CPU_EPOCHS = 32  # the image policy's cpu preset: about 40 minutes on 2 cores
 
 
 @dataclass
@@ -104,6 +105,14 @@ def make_config(preset: str, obs_type: str, out: str, policy: dict | None = None
         # condition tokens (docs/results.md); each stays one override away.
         sizes.update(objective="sample", causal_attn=False, memory_norm=True)
         settings.update(weight_decay=1e-3, epochs=33)
+    if image and preset == "cpu":
+        # The paper's encoder trains a few dozen samples a second on 2 cores. Its stem and first
+        # stage on 48x48 frames (2x2 pixel averages) train about 5x faster, and spatial softmax
+        # on their 11x11 map keeps where the block and agent are; the paper's crop, 42 of 48.
+        # Batch 32: twice the steps of batch 64 in about the same time, and it acted better.
+        sizes.update(vision_pool="spatial_softmax", vision_stages=1, vision_downsample=2,
+                     crop_shape=(42, 42))
+        settings.update(epochs=IMAGE_CPU_EPOCHS, batch_size=32)
     if {**sizes, **policy}.get("objective") == "flow" and "sampler" not in policy:
         sizes.update(sampler="euler", num_inference_steps=10)  # Euler steps of a straight path
     policy_config = PolicyConfig(obs_type=obs_type, **{**sizes, **policy})

@@ -131,8 +131,11 @@ class ImageEncoder(nn.Module):
     ``pool="spatial_softmax"``: the trunk's last feature map, ``num_keypoints`` learned
     keypoints, a linear layer and ReLU (``2 * num_keypoints`` features; the paper's encoder).
     ``out_dim`` is measured by a dry run on ``input_shape``. ``crop_shape=(84, 84)`` adds the
-    train/eval crop. ``imagenet_norm``: normalize with ImageNet's mean and std first; ``None``
-    means "only with pretrained ``weights``" (which need ``group_norm=False``).
+    train/eval crop. A smaller encoder for a CPU: ``stages`` keeps only the trunk's first
+    stages (1-4; with ``pool="spatial_softmax"``), and ``downsample=2`` averages each 2x2 block
+    of pixels first, so the trunk sees 48x48 of a 96x96 frame (``crop_shape`` is then in the
+    smaller image's pixels). ``imagenet_norm``: normalize with ImageNet's mean and std first;
+    ``None`` means "only with pretrained ``weights``" (which need ``group_norm=False``).
     """
 
     def __init__(
@@ -145,6 +148,8 @@ class ImageEncoder(nn.Module):
         crop_shape: Sequence[int] | None = None,
         input_shape: Sequence[int] = (3, 96, 96),
         imagenet_norm: bool | None = None,
+        stages: int = 4,
+        downsample: int = 1,
     ):
         super().__init__()
         if weights is not None and group_norm:
@@ -154,7 +159,15 @@ class ImageEncoder(nn.Module):
             raise ValueError(f"pool must be 'avg' or 'spatial_softmax', got {pool!r}")
         if len(input_shape) != 3 or input_shape[0] != 3:
             raise ValueError(f"input_shape must be (3, H, W), got {tuple(input_shape)}")
+        if stages not in (1, 2, 3, 4) or (stages < 4 and pool == "avg"):
+            raise ValueError(f"stages={stages}: expected 1-4 ResNet stages, and all 4 with "
+                             f"pool='avg' (got pool={pool!r})")
+        if downsample < 1 or input_shape[1] % downsample or input_shape[2] % downsample:
+            raise ValueError(f"downsample={downsample} must be >= 1 and divide the image's "
+                             f"height and width {tuple(input_shape[1:])}")
         self.input_shape = tuple(input_shape)
+        # Average 2x2 (or n x n) pixel blocks: a quarter of the pixels, without aliasing.
+        self.downsample = nn.AvgPool2d(downsample) if downsample > 1 else nn.Identity()
         self.crop = Crop(crop_shape) if crop_shape is not None else nn.Identity()
         self.imagenet_norm = weights is not None if imagenet_norm is None else imagenet_norm
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN)[:, None, None], persistent=False)
@@ -162,8 +175,10 @@ class ImageEncoder(nn.Module):
 
         resnet = get_resnet(name, weights)
         resnet = replace_bn_with_gn(resnet) if group_norm else resnet
-        # avg: up to avgpool + flatten, (B, 512); spatial softmax: a (B, C, H/32, W/32) map.
-        self.backbone = resnet if pool == "avg" else nn.Sequential(*list(resnet.children())[:-2])
+        # avg: up to avgpool + flatten, (B, 512); spatial softmax: the map after the stem (conv1,
+        # bn1, relu, maxpool) and ``stages`` stages, (B, C, H / 2^(stages+1), W / 2^(stages+1)).
+        self.backbone = resnet if pool == "avg" else \
+            nn.Sequential(*list(resnet.children())[:4 + stages])
         self.pool, self.head = nn.Identity(), nn.Identity()
         blank, width = torch.zeros(1, *self.input_shape), 2 * num_keypoints
         self.eval()  # the dry runs on a blank image below change no BatchNorm statistics
@@ -183,12 +198,13 @@ class ImageEncoder(nn.Module):
                              f"{tuple(images.shape)}")
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
-        """Crop and normalize, then the trunk: ``(B, 3, H, W)`` -> ``(B, 512)`` for
-        ``pool="avg"``, or the last feature map ``(B, C, h, w)`` for spatial softmax."""
-        x = self.crop(images)  # (B, 3, H, W) -> (B, 3, h, w) when cropping
+        """Downsample, crop and normalize, then the trunk: ``(B, 3, H, W)`` -> ``(B, 512)`` for
+        ``pool="avg"``, or the last feature map ``(B, C, h', w')`` for spatial softmax."""
+        x = self.downsample(images)  # (B, 3, H, W) -> (B, 3, H / n, W / n)
+        x = self.crop(x)  # (B, 3, H / n, W / n) -> (B, 3, h, w) when cropping
         if self.imagenet_norm:
             x = (x - self.mean) / self.std
-        return self.backbone(x)  # (B, 3, h, w) -> (B, 512) or (B, C, h / 32, w / 32)
+        return self.backbone(x)  # (B, 3, h, w) -> (B, 512) or (B, C, h', w')
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """``(B, 3, H, W) -> (B, out_dim)`` without input checks (used by the dry run)."""

@@ -12,7 +12,9 @@
 # 3. random and centre crops (96 -> 84, as the paper does for image Push-T);
 # 4. spatial-softmax keypoints drawn over a real Push-T frame;
 # 5. the feature vector that becomes the UNet's condition: image features and agent position
-#    concatenated over `obs_horizon` (To = 2) frames, built by the policy itself.
+#    concatenated over `obs_horizon` (To = 2) frames, built by the policy itself;
+# 6. the smaller encoder that two CPU cores can train, trained: its keypoints on a frame, and
+#    the image policy pushing the T from pixels alone.
 
 # %%
 # Install dp_tutorial when it is missing, and work from the repository's notebooks/ folder so that
@@ -36,11 +38,19 @@ import numpy as np
 import torch
 from torch import nn
 
+import tempfile
+from pathlib import Path
+
+from IPython.display import Image, display
+
 from dp_tutorial import smoke_mode
 from dp_tutorial.machine import use_idle_cores
 from dp_tutorial.dataset import PushTImageDataset
+from dp_tutorial.evaluate import EvalConfig, rollout
 from dp_tutorial.store import get_data_path, open_pusht_zarr
-from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
+from dp_tutorial.policy import DiffusionPolicy, PolicyConfig, build_obs_encoder
+from dp_tutorial.train import make_config, train
+from dp_tutorial.video import show_video, write_mp4
 from dp_tutorial.vision import (
     Crop,
     ImageEncoder,
@@ -53,6 +63,8 @@ THREADS = use_idle_cores()  # torch's default pool stalls when another process h
 torch.manual_seed(0)
 obs_horizon = 2
 EXTENT = (-0.5, 511.5, 511.5, -0.5)  # a 96-px frame drawn over the 512-px workspace
+ROOT = Path("..")  # the repository, seen from notebooks/
+workdir = Path(tempfile.mkdtemp(prefix="dp_tutorial_04_"))
 
 # %% [markdown]
 # ## A real frame
@@ -204,9 +216,8 @@ plt.show()
 # Untrained, the keypoints huddle around the centre (the printed span): the random 1x1
 # projections give nearly flat softmax maps over only 3x3 cells, whose mean is the middle.
 # Trained end to end, the maps sharpen and the keypoints come to track what the actions depend
-# on (in Levine et al.'s experiments, the objects being handled). This tutorial trains its CPU
-# policies on keypoint observations, not images, so trained image keypoints are not shown
-# here. The coordinates are continuous, so even a 3x3 grid can place a keypoint anywhere
+# on (in Levine et al.'s experiments, the objects being handled); section 6 shows those of a
+# trained encoder. The coordinates are continuous, so even a 3x3 grid can place a keypoint anywhere
 # between the outer cells' centres.
 #
 # ## 5. The condition vector
@@ -262,6 +273,104 @@ print(f"smallest image feature: {per_frame[:, :-2].min():.3f}")
 print("spatial softmax, 32 keypoints: global_cond of", obs_horizon * (kp_encoder.out_dim + 2))
 
 # %% [markdown]
+# ## 6. An encoder a CPU can train, and the image policy acting
+# The paper's encoder trains at a few dozen samples a second on two CPU cores: far too few for
+# a policy in under an hour. The `cpu` preset for images (`python -m dp_tutorial.train --preset
+# cpu --obs image --out runs/cpu_image`) keeps the paper's recipe (a ResNet-18 trained from
+# scratch, GroupNorm, spatial softmax, random crops of 7/8 of the frame) and shrinks what it
+# costs in two ways:
+#
+# - **a quarter of the pixels**: each 2x2 block of the 96x96 frame is averaged, so the trunk
+#   sees 48x48 (crops of 42x42). One pixel is then 10.7 workspace pixels, but the keypoints
+#   are expected positions, not cells, so they can move by much less than a pixel;
+# - **the stem and the first stage only** (`conv1`, `maxpool`, `layer1`): 64 channels on an
+#   11x11 grid, about 1.5% of ResNet-18's weights. Push-T's scene is three flat shapes on a
+#   plain floor; finding where they are needs no deep features.
+#
+# Together they make a training step about ten times cheaper than with the paper-size encoder
+# (docs/benchmarks.md has the timing, docs/results.md what the policy reaches). The cell prints
+# the path of one frame through the preset's encoder.
+
+# %%
+cpu_image = make_config("cpu", "image", "runs/cpu_image").policy
+small = build_obs_encoder(cpu_image)[0].eval()
+x = images[-1:]
+with torch.no_grad():
+    for name, layer in [("downsample", small.downsample), ("crop", small.crop),
+                        *zip(("conv1", "gn1", "relu", "maxpool", "layer1"), small.backbone, strict=True)]:
+        x = layer(x)
+        print(f"{name:<10} {tuple(x.shape)}")
+    print(f"{'keypoints':<10} {tuple(small.pool(x).shape)} -> features {small.out_dim}")
+n_small = sum(p.numel() for p in small.parameters())
+print(f"parameters: {n_small:,} (the paper-size trunk with this pooling: "
+      f"{sum(p.numel() for p in kp_encoder.parameters()):,})")
+
+# %% [markdown]
+# The trained policy: your run `runs/cpu_image/last.pt` if you have trained one (about 40
+# minutes on two cores). Without it the cell shows a recording of it instead. (In the quick
+# test mode it trains the same policy for a few steps on two episodes; it does not act well.)
+
+# %%
+checkpoint = ROOT / "runs/cpu_image/last.pt"
+if SMOKE:
+    train(make_config("cpu", "image", str(workdir / "smoke"), epochs=1, max_episodes=2,
+                      cpu_speed=False), progress=False)
+    image_policy = DiffusionPolicy.load(workdir / "smoke" / "last.pt").eval()
+elif checkpoint.is_file():
+    image_policy = DiffusionPolicy.load(checkpoint).eval()
+else:
+    image_policy = None
+    print(f"no {checkpoint}; train it with: python -m dp_tutorial.train --preset cpu --obs image "
+          "--out runs/cpu_image. A recording of that policy instead:")
+    display(Image(filename=str(ROOT / "docs/pusht_cpu_image.gif")))
+
+# %% [markdown]
+# Trained end to end, the keypoints leave the centre (section 4) and gather on what the
+# actions depend on. Below, the 32 keypoints of the trained encoder over the same frame, each
+# mapped from the 11x11 grid of the centre crop back to workspace pixels (to within half a
+# cell, 20 px), and the frames of one test episode (seed 100000) played by the policy from
+# pixels and its own position alone.
+
+# %%
+if image_policy is not None:
+    encoder = image_policy.obs_encoder
+    with torch.no_grad():
+        kp = encoder.keypoints(images[-1:])[0].numpy()  # (32, 2) in [-1, 1] over the grid
+    side = encoder.crop.crop_shape[0]  # 42: cell j of 11 centred near crop pixel 4 j
+    offset = (96 // cpu_image.vision_downsample - side) / 2  # the centre crop's margin
+    scale = 512 / (96 // cpu_image.vision_downsample)  # workspace px per downsampled px
+    kp_px = ((kp + 1) / 2 * (side - 2) + offset + 0.5) * scale
+    episode = EvalConfig(episodes=1, max_steps=24 if SMOKE else 300, videos=1)
+    traces, recorded = rollout(image_policy, [100000], episode, record={100000},
+                               generator=torch.Generator().manual_seed(0))
+    trace, played = traces[0], recorded[100000]
+    shown = np.linspace(0, len(played) - 1, 5).astype(int)
+    fig, axes = plt.subplots(1, 6, figsize=(16, 3))
+    axes[0].imshow(frames[-1], extent=EXTENT)
+    axes[0].scatter(kp_px[:, 0], kp_px[:, 1], c="gold", s=20, edgecolors="k")
+    axes[0].set(xlim=(0, 512), ylim=(512, 0), title="trained keypoints", xlabel="x (px)",
+                ylabel="y (px, down)")
+    for ax, t in zip(axes[1:], shown, strict=True):
+        ax.imshow(played[t], extent=EXTENT)
+        coverage = trace.coverage[t - 1] if t else 0.0
+        ax.set(title=f"step {t}, coverage {coverage:.0%}", xlabel="x (px)")
+    plt.tight_layout()
+    plt.show()
+    print(f"keypoints span x {kp_px[:, 0].min():.0f}..{kp_px[:, 0].max():.0f} px, "
+          f"y {kp_px[:, 1].min():.0f}..{kp_px[:, 1].max():.0f} px")
+    print(f"{len(trace.actions)} steps, best coverage {max(trace.coverage):.0%}, "
+          f"success: {trace.success}")
+    display(show_video(write_mp4(played, workdir / "image_policy.mp4", fps=10)))
+
+# %% [markdown]
+# It pushes, but far less surely than the keypoint policy: over 200 test episodes it scores
+# about 0.70 and rarely reaches 95% coverage, against 0.97 from keypoints. docs/results.md
+# shows why: the policy's loss depends far less on the images than the keypoint policy's does
+# on its observations. In 24,000 steps from scratch the encoder has learned to read the block's
+# pose only roughly. The paper-size encoder sees the frame at full resolution through all four stages
+# and trains for hundreds of thousands of steps on a GPU (the `paper` preset;
+# docs/benchmarks.md has the command).
+#
 # ## What we learned
 # - ResNet-18 shrinks a 96x96 frame to a 512 x 3 x 3 map; average pooling and no `fc` give
 #   the Colab's 512 features per frame.
@@ -275,8 +384,10 @@ print("spatial softmax, 32 keypoints: global_cond of", obs_horizon * (kp_encoder
 #   encoder; the paper uses them with spatial softmax, the Colab (and the `paper` preset)
 #   uses neither.
 # - Spatial softmax turns each learned map into an `(x, y)` keypoint; untrained, they sit in
-#   the middle; trained end to end they come to track what the actions depend on (not shown
-#   here: this tutorial trains on keypoint observations).
+#   the middle; trained end to end they move onto what the actions depend on (section 6).
+# - Two CPU cores can train an image policy in about 40 minutes if the trunk shrinks: 48x48
+#   frames and ResNet-18's first stage make a step ten times cheaper. It acts, but reads the
+#   block's pose only roughly in that time: a score near 0.70 against 0.97 from keypoints.
 # - The condition is `obs_horizon x (image features + agent_pos)` = 1028 numbers, with the
 #   agent position min-max normalized by the dataset's statistics, exactly what the policy
 #   feeds `ConditionalUnet1D(global_cond_dim=1028)`.

@@ -254,3 +254,27 @@ def test_the_compiled_step_trains_as_the_reference_does():
         fast.predict_action(obs, generator=torch.Generator().manual_seed(0))["action"],
         reference.predict_action(obs, generator=torch.Generator().manual_seed(0))["action"],
         atol=1e-3, rtol=1e-4)
+
+
+def test_a_frozen_copy_gets_the_same_parameters_so_the_ema_reaches_the_encoder():
+    """The EMA's copy is frozen; its parameter list must still hold the image encoder's, or
+    ``EMAModel.copy_to`` (which zips) leaves the acting policy's encoder at initialization."""
+    from diffusers.training_utils import EMAModel
+
+    from dp_tutorial.cpu_speed import speed_up_training
+    from dp_tutorial.policy import frozen_copy
+
+    torch.manual_seed(0)
+    cfg = PolicyConfig(obs_type="image", down_dims=(8, 16), diffusion_step_embed_dim=16,
+                       n_groups=4, vision_pool="spatial_softmax", vision_stages=1,
+                       vision_downsample=2, num_keypoints=4)
+    policy = DiffusionPolicy(cfg, image_stats())
+    ema_policy = frozen_copy(policy)
+    params, ema_params = speed_up_training(policy), speed_up_training(ema_policy)
+    assert [p.shape for p in params] == [p.shape for p in ema_params] and len(params) > 1
+    with torch.no_grad():
+        for p in params:
+            p.add_(1.0)  # as if trained
+    EMAModel(params).copy_to(ema_params)
+    trained, copied = policy.state_dict(), ema_policy.state_dict()
+    assert all(torch.equal(trained[key], copied[key]) for key in trained)

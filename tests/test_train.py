@@ -396,6 +396,11 @@ def test_transformer_optimizer_groups_follow_the_official_code(synth):
         "memory_norm": False})
     assert (official.policy.objective, official.policy.causal_attn, official.policy.memory_norm,
             official.weight_decay) == ("epsilon", True, False, 0.1)
+    image = make_config("cpu", "image", "x")  # a trunk a CPU trains in its budget
+    assert (image.policy.vision_pool, image.policy.vision_stages, image.policy.vision_downsample,
+            image.policy.crop_shape, image.batch_size) == ("spatial_softmax", 1, 2, (42, 42), 32)
+    with pytest.raises(ValueError, match="vision_stages=2 .*'avg'"):
+        make_config("paper", "image", "x", policy={"vision_stages": 2})
     flow = make_config("cpu", "keypoints", "x", policy={"network": "transformer",
                                                         "objective": "flow"})
     assert (flow.policy.objective, flow.policy.sampler) == ("flow", "euler")

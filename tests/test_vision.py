@@ -185,3 +185,31 @@ def test_imagenet_normalization_when_asked():
     std = torch.tensor(IMAGENET_STD)[:, None, None]
     with torch.no_grad():
         torch.testing.assert_close(enc(images), enc.backbone((images - mean) / std))
+
+
+def test_small_encoder_downsamples_then_keeps_the_first_stages():
+    torch.manual_seed(0)
+    enc = ImageEncoder(pool="spatial_softmax", num_keypoints=8, crop_shape=(42, 42),
+                       stages=1, downsample=2).eval()
+    # 96 -> 48 (2x2 averages) -> 42 (centre crop) -> stem /4 -> layer1: 64 x 11 x 11.
+    assert enc.pool.input_shape == (64, 11, 11) and enc.out_dim == 16
+    assert len(enc.backbone) == 5 and len(enc.backbone[-1]) == 2  # stem (4), layer1's 2 blocks
+    images = torch.rand(2, 3, 96, 96)
+    halved = images.unflatten(2, (48, 2)).unflatten(4, (48, 2)).mean(dim=(3, 5))
+    with torch.no_grad():
+        torch.testing.assert_close(enc.downsample(images), halved)
+        torch.testing.assert_close(enc.features(images), enc.backbone(halved[..., 3:45, 3:45]))
+        assert enc(images).shape == (2, 16)
+    two = ImageEncoder(pool="spatial_softmax", stages=2, downsample=2)
+    assert two.pool.input_shape == (128, 6, 6)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"stages": 2}, "all 4 with pool='avg'"),
+    ({"stages": 0, "pool": "spatial_softmax"}, "stages=0"),
+    ({"downsample": 5}, "downsample=5 must"),
+    ({"downsample": 0}, "downsample=0 must"),
+])
+def test_small_encoder_errors(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ImageEncoder(**kwargs)
