@@ -284,8 +284,9 @@ print("spatial softmax, 32 keypoints: global_cond of", obs_horizon * (kp_encoder
 #   sees 48x48 (crops of 42x42). One pixel is then 10.7 workspace pixels, but the keypoints
 #   are expected positions, not cells, so they can move by much less than a pixel;
 # - **the stem and the first stage only** (`conv1`, `maxpool`, `layer1`): 64 channels on an
-#   11x11 grid, about 1.5% of ResNet-18's weights. Push-T's scene is three flat shapes on a
-#   plain floor; finding where they are needs no deep features.
+#   11x11 grid, a small fraction of ResNet-18's weights (the cell prints both counts).
+#   Push-T's scene is three flat shapes on a plain floor; finding where they are needs no
+#   deep features.
 #
 # Together they make a training step about ten times cheaper than with the paper-size encoder
 # (docs/benchmarks.md has the timing, docs/results.md what the policy reaches). The cell prints
