@@ -106,9 +106,10 @@ def make_config(preset: str, obs_type: str, out: str, policy: dict | None = None
         sizes.update(objective="sample", causal_attn=False, memory_norm=True)
         settings.update(weight_decay=1e-3, epochs=33)
     if image and preset == "cpu":
-        # The paper's encoder trains a few dozen samples a second on 2 cores. Its stem and first
-        # stage on 48x48 frames (2x2 pixel averages) train about 5x faster, and spatial softmax
-        # on their 11x11 map keeps where the block and agent are; the paper's crop, 42 of 48.
+        # The paper's encoder is too slow to train on 2 cores in an hour (docs/benchmarks.md).
+        # Its stem and first stage on 48x48 frames (2x2 pixel averages) are an order of magnitude
+        # cheaper, and spatial softmax on their 11x11 map keeps where the block and agent are;
+        # the paper's crop, 42 of 48.
         # Batch 32: twice the steps of batch 64 in about the same time, and it acted better.
         sizes.update(vision_pool="spatial_softmax", vision_stages=1, vision_downsample=2,
                      crop_shape=(42, 42))
