@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from dp_tutorial.policy import OBS_TYPES, PolicyConfig
 
 PRESETS = ("tiny", "cpu", "paper")
-IMAGE_CPU_EPOCHS = 32  # the image policy's cpu preset: about 40 minutes on 2 cores
 
 
 @dataclass
@@ -113,7 +112,7 @@ def make_config(preset: str, obs_type: str, out: str, policy: dict | None = None
         # Batch 32: twice the steps of batch 64 in about the same time, and it acted better.
         sizes.update(vision_pool="spatial_softmax", vision_stages=1, vision_downsample=2,
                      crop_shape=(42, 42))
-        settings.update(epochs=IMAGE_CPU_EPOCHS, batch_size=32)
+        settings.update(epochs=32, batch_size=32)  # about 40 minutes (docs/results.md)
     if {**sizes, **policy}.get("objective") == "flow" and "sampler" not in policy:
         sizes.update(sampler="euler", num_inference_steps=10)  # Euler steps of a straight path
     policy_config = PolicyConfig(obs_type=obs_type, **{**sizes, **policy})

@@ -337,10 +337,12 @@ if image_policy is not None:
     encoder = image_policy.obs_encoder
     with torch.no_grad():
         kp = encoder.keypoints(images[-1:])[0].numpy()  # (32, 2) in [-1, 1] over the grid
-    side = encoder.crop.crop_shape[0]  # 42: cell j of 11 centred near crop pixel 4 j
-    offset = (96 // cpu_image.vision_downsample - side) / 2  # the centre crop's margin
-    scale = 512 / (96 // cpu_image.vision_downsample)  # workspace px per downsampled px
-    kp_px = ((kp + 1) / 2 * (side - 2) + offset + 0.5) * scale
+    shown_cfg = image_policy.config
+    seen = shown_cfg.image_shape[-1] // shown_cfg.vision_downsample  # 48: the trunk's frame
+    stride = 2 ** (shown_cfg.vision_stages + 1)  # 4: cell j centred near crop pixel 4 j
+    cells = encoder.pool.input_shape[-1]  # 11
+    offset = (seen - encoder.crop.crop_shape[0]) / 2  # the centre crop's margin
+    kp_px = ((kp + 1) / 2 * stride * (cells - 1) + offset + 0.5) * 512 / seen
     episode = EvalConfig(episodes=1, max_steps=24 if SMOKE else 300, videos=1)
     traces, recorded = rollout(image_policy, [100000], episode, record={100000},
                                generator=torch.Generator().manual_seed(0))
@@ -368,8 +370,8 @@ if image_policy is not None:
 # about 0.70 and rarely reaches 95% coverage, against 0.97 from keypoints. docs/results.md
 # shows why: the policy's loss depends far less on the images than the keypoint policy's does
 # on its observations. In 24,000 steps from scratch the encoder has learned to read the block's
-# pose only roughly. The paper-size encoder sees the frame at full resolution through all four stages
-# and trains for hundreds of thousands of steps on a GPU (the `paper` preset;
+# pose only roughly. The paper-size encoder sees the frame at full resolution through all four
+# stages and trains for hundreds of thousands of steps on a GPU (the `paper` preset;
 # docs/benchmarks.md has the command).
 #
 # ## What we learned
