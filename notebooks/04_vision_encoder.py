@@ -369,8 +369,12 @@ if image_policy is not None:
 # It pushes, but far less surely than the keypoint policy: over 200 test episodes it scores
 # about 0.70 and rarely reaches 95% coverage, against 0.97 from keypoints. docs/results.md
 # shows why: the policy's loss depends far less on the images than the keypoint policy's does
-# on its observations. In 24,000 steps from scratch the encoder has learned to read the block's
-# pose only roughly. The paper-size encoder sees the frame at full resolution through all four
+# on its observations, and `benchmarks/image_features.py` shows what its features hold: a
+# linear read-out of them recovers most of the block's position but hardly its orientation
+# (from the recorded keypoints it recovers both exactly), and turning the T onto its target is
+# most of the task. In 24,000
+# steps from scratch the diffusion loss has taught the encoder the block's position, not yet
+# its orientation. The paper-size encoder sees the frame at full resolution through all four
 # stages and trains for hundreds of thousands of steps on a GPU (the `paper` preset;
 # docs/benchmarks.md has the command).
 #
@@ -389,8 +393,9 @@ if image_policy is not None:
 # - Spatial softmax turns each learned map into an `(x, y)` keypoint; untrained, they sit in
 #   the middle; trained end to end they move onto what the actions depend on (section 6).
 # - Two CPU cores can train an image policy in about 40 minutes if the trunk shrinks: 48x48
-#   frames and ResNet-18's first stage make a step ten times cheaper. It acts, but reads the
-#   block's pose only roughly in that time: a score near 0.70 against 0.97 from keypoints.
+#   frames and ResNet-18's first stage make a step ten times cheaper. It acts, but in that
+#   time its encoder learns where the block is, hardly how it is turned: a score near 0.70
+#   against 0.97 from keypoints.
 # - The condition is `obs_horizon x (image features + agent_pos)` = 1028 numbers, with the
 #   agent position min-max normalized by the dataset's statistics, exactly what the policy
 #   feeds `ConditionalUnet1D(global_cond_dim=1028)`.

@@ -213,3 +213,46 @@ def test_small_encoder_downsamples_then_keeps_the_first_stages():
 def test_small_encoder_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ImageEncoder(**kwargs)
+
+
+def _image_features_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "image_features.py"
+    spec = importlib.util.spec_from_file_location("image_features", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return path, module
+
+
+def test_the_feature_probe_scores_a_linear_read_out_on_held_out_rows():
+    """benchmarks/image_features.py's probe: exact for a linear target, near 0 for noise."""
+    held_out_r2 = _image_features_script()[1].held_out_r2
+    rng = np.random.default_rng(0)
+    inputs, fit = rng.normal(size=(400, 6)), np.arange(400) % 5 != 0
+    targets = np.c_[inputs @ rng.normal(size=6) + 3.0, rng.normal(size=400)]
+    r2 = held_out_r2(inputs, targets, fit)
+    assert r2[0] > 1 - 1e-9 and r2[1] < 0.1
+
+
+@pytest.mark.slow
+def test_the_feature_probe_runs_on_an_image_checkpoint(data_root, tmp_path):
+    import subprocess
+    import sys
+
+    from dp_tutorial.dataset import PushTImageDataset
+    from dp_tutorial.policy import DiffusionPolicy
+    from dp_tutorial.presets import make_config
+
+    stats = PushTImageDataset(str(data_root), max_episodes=3).stats
+    policy = DiffusionPolicy(make_config("cpu", "image", str(tmp_path)).policy, stats)
+    policy.save(tmp_path / "last.pt", ema_model=policy)
+    script = _image_features_script()[0]
+    done = subprocess.run([sys.executable, str(script), "--ckpt", str(tmp_path / "last.pt"),
+                           "--frames", "200", "--data", str(data_root)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "recorded keypoints: [1.0, 1.0, 1.0, 1.0]" in done.stdout
+    row = next(line for line in done.stdout.splitlines() if line.startswith(f"| {tmp_path}"))
+    assert len(row.split("|")[3].split("/")) == 4  # x, y, cos, sin
