@@ -14,6 +14,8 @@ For each checkpoint (EMA weights, eval mode: the centre crop):
   ``--frames`` frames: fitted on the episodes whose index is not a multiple of 5, scored on the
   others. The recorded block keypoints (``data/keypoint``) are a rotation and a shift of fixed
   points, so they give 1.0: a check of the probe itself.
+
+``--episodes N`` draws the 128 windows from the first N episodes only (quicker to load).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import torch
 from dp_tutorial.dataset import PushTImageDataset
 from dp_tutorial.policy import DiffusionPolicy
 from dp_tutorial.store import get_data_path, open_pusht_zarr
+from dp_tutorial.vision import SpatialSoftmax
 
 TARGETS = ("x", "y", "cos", "sin")
 
@@ -34,6 +37,9 @@ def held_out_r2(inputs: np.ndarray, targets: np.ndarray, fit: np.ndarray) -> np.
     """R^2 per target column of a linear fit (with an intercept) on the rows ``fit``, scored on
     the other rows."""
     design = np.c_[inputs, np.ones(len(inputs))]
+    if fit.sum() <= design.shape[1] or fit.all():
+        raise ValueError(f"{fit.sum()} rows to fit {design.shape[1]} coefficients and "
+                         f"{(~fit).sum()} to score them: use more --frames")
     weights, *_ = np.linalg.lstsq(design[fit], targets[fit], rcond=None)
     error = ((design[~fit] @ weights - targets[~fit]) ** 2).sum(0)
     return 1 - error / ((targets[~fit] - targets[~fit].mean(0)) ** 2).sum(0)
@@ -59,10 +65,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ckpt", nargs="+", required=True, help="image-policy checkpoints")
     parser.add_argument("--frames", type=int, default=3000, help="frames for the probes")
+    parser.add_argument("--episodes", type=int,
+                        help="the first N episodes give the windows (default: all)")
     parser.add_argument("--data", help="Push-T store or its folder (default: $DP_TUTORIAL_DATA)")
     args = parser.parse_args()
 
-    root = open_pusht_zarr(get_data_path(args.data, download=False))
+    store = get_data_path(args.data, download=False)
+    root = open_pusht_zarr(store)
     n_frames = root["data/state"].shape[0]
     if not 10 <= args.frames <= n_frames:
         raise SystemExit(f"--frames {args.frames}: expected 10 to {n_frames}")
@@ -80,6 +89,7 @@ def main() -> None:
     print("| checkpoint | k=10 loss: own / swapped images / swapped agent_pos | R^2 from the "
           "features (x, y, cos, sin) | R^2 from the keypoints |")
     print("|---|---|---|---|")
+    dataset = None
     for path in args.ckpt:
         policy = DiffusionPolicy.load(path).eval()
         if policy.config.obs_type != "image":
@@ -89,11 +99,18 @@ def main() -> None:
             chunks = images.split(256)
             features = torch.cat([encoder(c) for c in chunks]).numpy()  # (N, F)
             keypoints = (torch.cat([encoder.keypoints(c).flatten(1) for c in chunks]).numpy()
-                         if encoder.pool.__class__.__name__ == "SpatialSoftmax" else None)
-        dataset = PushTImageDataset(args.data, image_dtype=torch.float32, stats=policy.stats)
+                         if isinstance(encoder.pool, SpatialSoftmax) else None)
+        try:
+            cells = [" / ".join(f"{v:.2f}" for v in held_out_r2(x, block, fit)) if x is not None
+                     else "(average pooling: no keypoints)" for x in (features, keypoints)]
+        except ValueError as error:
+            raise SystemExit(f"{path}: {features.shape[1]} features; {error}") from None
+        if dataset is None or not all(  # the windows, normalized as this policy was trained
+                np.array_equal(dataset.stats[k][n], policy.stats[k][n])
+                for k in policy.stats for n in policy.stats[k]):
+            dataset = PushTImageDataset(store, image_dtype=torch.float32, stats=policy.stats,
+                                        max_episodes=args.episodes)
         loss = swapped_losses(policy, dataset)
-        cells = [" / ".join(f"{v:.2f}" for v in held_out_r2(x, block, fit)) if x is not None
-                 else "(average pooling: no keypoints)" for x in (features, keypoints)]
         ratios = {k: f"{loss[k]:.3f} ({loss[k] / loss['own']:.1f}x)"
                   for k in ("image", "agent_pos")}
         print(f"| {path} | {loss['own']:.3f} / {ratios['image']} / {ratios['agent_pos']} | "

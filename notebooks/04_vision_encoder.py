@@ -371,12 +371,11 @@ if image_policy is not None:
 # shows why: the policy's loss depends far less on the images than the keypoint policy's does
 # on its observations, and `benchmarks/image_features.py` shows what its features hold: a
 # linear read-out of them recovers most of the block's position but hardly its orientation
-# (from the recorded keypoints it recovers both exactly), and turning the T onto its target is
-# most of the task. In 24,000
-# steps from scratch the diffusion loss has taught the encoder the block's position, not yet
-# its orientation. The paper-size encoder sees the frame at full resolution through all four
-# stages and trains for hundreds of thousands of steps on a GPU (the `paper` preset;
-# docs/benchmarks.md has the command).
+# (from the recorded keypoints it recovers both exactly), and turning the T onto its goal is
+# most of the task. In 24,000 steps from scratch the diffusion loss has taught the encoder the
+# block's position, not yet its orientation. The paper-size encoder sees the frame at full
+# resolution through all four stages and trains for hundreds of thousands of steps on a GPU
+# (the `paper` preset; docs/benchmarks.md has the command).
 #
 # ## What we learned
 # - ResNet-18 shrinks a 96x96 frame to a 512 x 3 x 3 map; average pooling and no `fc` give

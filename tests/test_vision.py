@@ -227,13 +227,16 @@ def _image_features_script():
 
 
 def test_the_feature_probe_scores_a_linear_read_out_on_held_out_rows():
-    """benchmarks/image_features.py's probe: exact for a linear target, near 0 for noise."""
+    """benchmarks/image_features.py's probe: exact for a linear target; for noise, which 300
+    inputs fit well on the 320 fitted rows, below 0 on the held-out ones."""
     held_out_r2 = _image_features_script()[1].held_out_r2
     rng = np.random.default_rng(0)
-    inputs, fit = rng.normal(size=(400, 6)), np.arange(400) % 5 != 0
-    targets = np.c_[inputs @ rng.normal(size=6) + 3.0, rng.normal(size=400)]
+    inputs, fit = rng.normal(size=(400, 300)), np.arange(400) % 5 != 0
+    targets = np.c_[inputs[:, :6] @ rng.normal(size=6) + 3.0, rng.normal(size=400)]
     r2 = held_out_r2(inputs, targets, fit)
-    assert r2[0] > 1 - 1e-9 and r2[1] < 0.1
+    assert r2[0] > 1 - 1e-9 and r2[1] < 0
+    with pytest.raises(ValueError, match="more --frames"):
+        held_out_r2(inputs[:100], targets[:100], fit[:100])
 
 
 @pytest.mark.slow
@@ -250,9 +253,10 @@ def test_the_feature_probe_runs_on_an_image_checkpoint(data_root, tmp_path):
     policy.save(tmp_path / "last.pt", ema_model=policy)
     script = _image_features_script()[0]
     done = subprocess.run([sys.executable, str(script), "--ckpt", str(tmp_path / "last.pt"),
-                           "--frames", "200", "--data", str(data_root)],
+                           "--frames", "200", "--episodes", "5", "--data", str(data_root)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert "recorded keypoints: [1.0, 1.0, 1.0, 1.0]" in done.stdout
+    recorded = json.loads(done.stdout.split("recorded keypoints: ")[1].splitlines()[0])
+    assert len(recorded) == 4 and min(recorded) > 0.999  # the probe's own check
     row = next(line for line in done.stdout.splitlines() if line.startswith(f"| {tmp_path}"))
-    assert len(row.split("|")[3].split("/")) == 4  # x, y, cos, sin
+    assert [len(cell.split("/")) for cell in row.split("|")[2:5]] == [3, 4, 4]
