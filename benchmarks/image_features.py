@@ -30,8 +30,6 @@ from dp_tutorial.policy import DiffusionPolicy
 from dp_tutorial.store import get_data_path, open_pusht_zarr
 from dp_tutorial.vision import SpatialSoftmax
 
-TARGETS = ("x", "y", "cos", "sin")
-
 
 def held_out_r2(inputs: np.ndarray, targets: np.ndarray, fit: np.ndarray) -> np.ndarray:
     """R^2 per target column of a linear fit (with an intercept) on the rows ``fit``, scored on

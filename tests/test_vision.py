@@ -215,21 +215,23 @@ def test_small_encoder_errors(kwargs, match):
         ImageEncoder(**kwargs)
 
 
-def _image_features_script():
-    import importlib.util
-    from pathlib import Path
+IMAGE_FEATURES = Path(__file__).resolve().parents[1] / "benchmarks" / "image_features.py"
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "image_features.py"
-    spec = importlib.util.spec_from_file_location("image_features", path)
+
+def _held_out_r2():
+    """``held_out_r2`` of benchmarks/image_features.py (a script, not a package module)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("image_features", IMAGE_FEATURES)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return path, module
+    return module.held_out_r2
 
 
 def test_the_feature_probe_scores_a_linear_read_out_on_held_out_rows():
     """benchmarks/image_features.py's probe: exact for a linear target; for noise, which 300
     inputs fit well on the 320 fitted rows, below 0 on the held-out ones."""
-    held_out_r2 = _image_features_script()[1].held_out_r2
+    held_out_r2 = _held_out_r2()
     rng = np.random.default_rng(0)
     inputs, fit = rng.normal(size=(400, 300)), np.arange(400) % 5 != 0
     targets = np.c_[inputs[:, :6] @ rng.normal(size=6) + 3.0, rng.normal(size=400)]
@@ -251,8 +253,7 @@ def test_the_feature_probe_runs_on_an_image_checkpoint(data_root, tmp_path):
     stats = PushTImageDataset(str(data_root), max_episodes=3).stats
     policy = DiffusionPolicy(make_config("cpu", "image", str(tmp_path)).policy, stats)
     policy.save(tmp_path / "last.pt", ema_model=policy)
-    script = _image_features_script()[0]
-    done = subprocess.run([sys.executable, str(script), "--ckpt", str(tmp_path / "last.pt"),
+    done = subprocess.run([sys.executable, str(IMAGE_FEATURES), "--ckpt", str(tmp_path / "last.pt"),
                            "--frames", "200", "--episodes", "5", "--data", str(data_root)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
