@@ -1,10 +1,10 @@
 """Rollout videos for the Diffusion Policy tutorial: frames -> H.264 mp4 or GIF, shown inline
-(a leaf: numpy, imageio and the ``files`` leaf; IPython when showing one).
+(a leaf: numpy, imageio, Pillow and the ``files`` leaf; IPython when showing one).
 
-Uses imageio with imageio-ffmpeg's bundled FFmpeg. The mp4 is H.264 in yuv420p with even sides,
-which browsers, Jupyter and Colab play. A video is moved into place only once its writer has
-finished and, for an mp4, FFmpeg counts every frame in it: a writer stopped early (a Ctrl-C, a
-full disk) leaves no truncated video under the final name.
+Uses imageio with imageio-ffmpeg's bundled FFmpeg for the mp4, Pillow for the GIF. The mp4 is
+H.264 in yuv420p with even sides, which browsers, Jupyter and Colab play. A video is moved into
+place only once its writer has finished and, for an mp4, FFmpeg counts every frame in it: a
+writer stopped early (a Ctrl-C, a full disk) leaves no truncated video under the final name.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from pathlib import Path
 import imageio.v2 as imageio
 import imageio_ffmpeg
 import numpy as np
+from PIL import Image
 
 from dp_tutorial.files import atomic_path
 
@@ -60,11 +61,26 @@ def write_mp4(frames, path: str | os.PathLike, fps: float = 10) -> Path:
     return Path(path)
 
 
+def _gif_delay_ms(fps: float) -> int:
+    """The delay each frame of a GIF at ``fps`` carries, in ms: 1000 / fps rounded to 10 ms.
+
+    GIF stores delays in hundredths of a second, so fps 5 -> 200 ms and 10 -> 100 ms are exact,
+    while fps 30 -> 30 ms (33.3 Hz) is not. At least 20 ms: browsers show shorter delays
+    (0 or 10 ms) as 100 ms, so above 50 fps a GIF plays at 50 fps rather than 10."""
+    return 10 * max(2, round(100 / fps))
+
+
 def write_gif(frames, path: str | os.PathLike, fps: float = 10) -> Path:
-    """Write frames (list or array of (H, W, 3) uint8) as a looping GIF."""
+    """Write frames (list or array of (H, W, 3) uint8) as a GIF that loops forever, each frame
+    shown 1000 / fps ms, rounded to GIF's 10 ms (``_gif_delay_ms``). Pillow stores a run of
+    identical frames as one frame shown as long, so reading it back can give fewer frames."""
     stack = _check_frames(frames, fps)
+    # Pillow itself, whose `duration` is ms in every version: imageio's v2 mimsave took seconds
+    # before its pillow plugin replaced GIF-PIL, and seconds passed as ms round to 0 ms delays.
+    images = [Image.fromarray(frame) for frame in stack]
     with atomic_path(path) as tmp:
-        imageio.mimsave(tmp, list(stack), format="GIF", duration=1.0 / fps, loop=0)
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                       duration=_gif_delay_ms(fps), loop=0)  # loop=0: repeat forever
     return Path(path)
 
 

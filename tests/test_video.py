@@ -34,6 +34,27 @@ def test_gif_reads_back(tmp_path):
     assert len(frames) == 5 and frames[0].shape[:2] == (50, 66)
 
 
+def _gif_delays(path):
+    """Each frame's delay in ms and the loop count, as Pillow reads them from the file."""
+    from PIL import Image, ImageSequence
+
+    with Image.open(path) as im:
+        return [f.info.get("duration") for f in ImageSequence.Iterator(im)], im.info.get("loop")
+
+
+@pytest.mark.parametrize("fps, delay_ms", [(5, 200), (10, 100), (30, 30), (1000, 20)])
+def test_gif_frames_carry_the_delay_of_their_fps_and_loop(tmp_path, fps, delay_ms):
+    # GIF stores delays in 10 ms steps: fps 30 rounds to 30 ms; browsers show under 20 ms as 100
+    delays, loop = _gif_delays(write_gif(_frames(n=6), tmp_path / "clip.gif", fps=fps))
+    assert delays == [delay_ms] * 6 and loop == 0  # loop 0: forever
+
+
+def test_gif_repeated_frames_keep_their_time(tmp_path):
+    a, b = _frames(n=2)
+    delays, _ = _gif_delays(write_gif([a, b, b, b, a], tmp_path / "hold.gif", fps=5))
+    assert delays == [200, 600, 200]  # Pillow stores a held frame once, shown as long
+
+
 @pytest.mark.parametrize(
     "frames, error",
     [([], ValueError), (np.zeros((3, 8, 8), np.uint8), ValueError),
