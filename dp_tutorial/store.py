@@ -6,13 +6,19 @@ The store is the zarr group ``pusht_cchi_v7_replay.zarr`` (a directory, or zippe
 ``.zarr.zip``). Opening it checks what zarr would read silently as zeros or garbage: each array
 present with its dtype and shape, every chunk there, a zip's CRCs, episode ends that partition
 the frames; reading an array names the first non-finite value or undecodable chunk.
+
+``python -m dp_tutorial.store [--data PATH] [--check-only]`` fetches the store once, ahead of
+training, saying where it goes, and checks it (the zip's sha256, then opening it).
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
+import glob
 import hashlib
 import os
+import sys
 import zipfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -27,6 +33,7 @@ ZIP_NAME = f"{STORE_NAME}.zip"
 ENV_VAR = "DP_TUTORIAL_DATA"
 GDRIVE_FILE_ID = "1KY1InLurpMvJDRb14L9NlXT_fEsCvVUq"  # the file the reference Colab downloads
 ZIP_SHA256 = "ab34e86bb104fe7e1710eb3cce98cf85312f728cc684df6b01850ff7a8969b21"
+ZIP_BYTES = 31_146_151  # that file's size, measured: announced before a download starts
 # Each array: (dtype kind "i" or "f", shape after the frame axis with None for any size, meaning)
 LAYOUT = {
     "meta/episode_ends": ("i", (), "int (E): exclusive end frame of each episode"),
@@ -43,6 +50,16 @@ _checkout = Path(__file__).resolve().parent.parent
 DEFAULT_DATA_DIR = _checkout / "data" if (_checkout / "pyproject.toml").exists() else Path("data")
 
 Downloader = Callable[[str, Path], None]  # (Google Drive file id, destination file) -> None
+Say = Callable[[str], None]  # where a progress line goes (where None is allowed, it silences)
+
+
+def say_to_stderr(line: str) -> None:
+    """The default ``say``: stderr (looked up at each call, so pytest's capsys sees it)."""
+    print(line, file=sys.stderr, flush=True)
+
+
+def _first_line(error: BaseException) -> str:
+    return (str(error).splitlines() or [type(error).__name__])[0]
 
 
 # ---------------------------------------------------------------- getting the data
@@ -66,27 +83,41 @@ def gdown_download(file_id: str, destination: Path) -> None:
     try:
         fetched = gdown.download(id=file_id, output=str(destination), quiet=False)
     except Exception as error:  # requests' network errors, Drive's quota page, ...
-        raise ConnectionError(f"gdown failed: {type(error).__name__}: {error}") from error
+        raise ConnectionError(f"gdown failed: {type(error).__name__}: {_first_line(error)}"
+                              ) from error
+    finally:  # gdown keeps a failed transfer's bytes for a resume we never ask for
+        destination = Path(destination)
+        for part in destination.parent.glob(f"{glob.escape(destination.name)}*.gdown.part"):
+            part.unlink(missing_ok=True)
     if fetched is None or not Path(destination).is_file():
         raise ConnectionError(f"gdown could not fetch Google Drive file {file_id}")
 
 
 def download_pusht(data_dir: str | os.PathLike = DEFAULT_DATA_DIR,
                    downloader: Downloader | None = None, file_id: str = GDRIVE_FILE_ID,
-                   sha256: str = ZIP_SHA256) -> Path:
+                   sha256: str = ZIP_SHA256, say: Say | None = say_to_stderr) -> Path:
     """Download the store zip into ``data_dir``, check its sha256, and only then move it in
-    place: an interrupted or corrupt download never leaves a ``.zarr.zip`` a later run loads."""
+    place: an interrupted or corrupt download never leaves a ``.zarr.zip`` a later run loads.
+    First ``say`` one line of what, how big and where (stderr; ``None`` says nothing), so a
+    first training's pause has a reason."""
     data_dir = Path(data_dir)
+    if say is not None:
+        say(f"downloading the Push-T demonstrations ({ZIP_BYTES / 1e6:.1f} MB, the Google Drive "
+            f"file the Diffusion Policy Colab uses) to {(data_dir / ZIP_NAME).resolve()}; "
+            "later runs find it there")
     with atomic_path(data_dir / ZIP_NAME) as partial:
         try:
             (downloader or gdown_download)(file_id, partial)
         except OSError as error:  # ConnectionError included: say what to do instead
-            raise ConnectionError(f"could not download Push-T ({error}). Offline? Put {ZIP_NAME} "
-                                  f"(sha256 {sha256}) in {data_dir.resolve()}, or point "
-                                  f"${ENV_VAR} at a folder holding it.") from error
+            # What to do first: the network's own words are long and come last.
+            raise ConnectionError(f"could not download Push-T. Offline? Put {ZIP_NAME} "
+                                  f"({ZIP_BYTES:,} bytes, sha256 {sha256}) in "
+                                  f"{data_dir.resolve()}, or point ${ENV_VAR} at a folder "
+                                  f"holding it. ({_first_line(error)})") from error
         if (got := sha256_of(partial)) != sha256:
-            raise ValueError(f"downloaded {ZIP_NAME} has sha256 {got}, expected {sha256}; nothing "
-                             f"was kept. Retry, or put a good copy in {data_dir.resolve()}.")
+            raise ValueError(f"downloaded {ZIP_NAME} has sha256 {got} ({partial.stat().st_size:,} "
+                             f"bytes), expected {sha256}; nothing was kept. Retry, or put a good "
+                             f"copy in {data_dir.resolve()}.")
     return data_dir / ZIP_NAME
 
 
@@ -99,21 +130,30 @@ def _store_in(candidate: Path) -> Path | None:
     return next((candidate / n for n in (STORE_NAME, ZIP_NAME) if (candidate / n).exists()), None)
 
 
-def get_data_path(path: str | os.PathLike | None = None, download: bool = True,
-                  downloader: Downloader | None = None) -> Path:
-    """Return a local Push-T store: ``path``, then ``$DP_TUTORIAL_DATA``, then ``data/``.
-
-    Each may name the store itself or a folder holding it. A place you named that holds no store
-    is an error, not a silent download. With nothing found, the zip is downloaded into ``data/``
-    (``download=False`` raises instead); ``downloader`` replaces gdown, e.g. in tests.
-    """
-    for source, value in (("path", path), (f"${ENV_VAR}", os.environ.get(ENV_VAR))):
+def _named_place(path: str | os.PathLike | None, label: str = "path") -> tuple[str, Path] | None:
+    """The first place named, ``path`` then ``$DP_TUTORIAL_DATA``, as (who named it, place)."""
+    for source, value in ((label, path), (f"${ENV_VAR}", os.environ.get(ENV_VAR))):
         if value is None:
             continue
         if str(value) == "":
             raise FileNotFoundError(f"{source} is empty; expected a Push-T store or its folder")
-        if (found := _store_in(Path(value).expanduser())) is None:
-            raise FileNotFoundError(f"{source}={str(value)!r} is neither a zarr store nor a "
+        return source, Path(value).expanduser()
+    return None
+
+
+def get_data_path(path: str | os.PathLike | None = None, download: bool = True,
+                  downloader: Downloader | None = None, say: Say | None = say_to_stderr) -> Path:
+    """Return a local Push-T store: ``path``, then ``$DP_TUTORIAL_DATA``, then ``data/``.
+
+    Each may name the store itself or a folder holding it. A place you named that holds no store
+    is an error, not a silent download. With nothing found, the zip is downloaded into ``data/``
+    (``download=False`` raises instead), announced through ``say``; ``downloader`` replaces
+    gdown, e.g. in tests.
+    """
+    if (named := _named_place(path)) is not None:
+        source, place = named
+        if (found := _store_in(place)) is None:
+            raise FileNotFoundError(f"{source}={str(place)!r} is neither a zarr store nor a "
                                     f"folder holding {STORE_NAME} or {ZIP_NAME}")
         return found
     if (found := _store_in(DEFAULT_DATA_DIR)) is not None:
@@ -122,7 +162,7 @@ def get_data_path(path: str | os.PathLike | None = None, download: bool = True,
         raise FileNotFoundError(f"no Push-T store in {DEFAULT_DATA_DIR.resolve()} and "
                                 f"download=False: put {ZIP_NAME} there, or set ${ENV_VAR} to a "
                                 "folder holding it")
-    return download_pusht(DEFAULT_DATA_DIR, downloader=downloader)
+    return download_pusht(DEFAULT_DATA_DIR, downloader=downloader, say=say)
 
 
 # ---------------------------------------------------------------- reading arrays
@@ -236,3 +276,91 @@ def open_pusht_zarr(path: str | os.PathLike) -> zarr.Group:
         raise ValueError(f"{path} is not a zarr store ({type(error).__name__}: {error}); "
                          f"expected a zarr directory or zip holding:\n{LAYOUT_TEXT}") from None
     return check_layout(root, where=str(path))
+
+
+# ---------------------------------------------------------------- the command
+
+
+def locate(data: str | os.PathLike | None = None) -> tuple[str, Path, Path | None]:
+    """Where the command looks, ``data`` then ``$DP_TUTORIAL_DATA`` then ``data/``, as (who
+    named it, the place, the store found there or None). With none found, the place is the
+    folder to download into, so a named place that holds no store is filled, not refused."""
+    source, place = _named_place(data, "--data") or ("data/", DEFAULT_DATA_DIR)
+    found = _store_in(place)
+    if found is None and place.name.endswith((".zip", ".zarr")):  # a store's name, not a folder's
+        what = "is not a zarr store" if place.exists() else "does not exist"
+        raise FileNotFoundError(f"{source}={str(place)!r} {what}; expected a Push-T store or a "
+                                f"folder to download {ZIP_NAME} into")
+    return source, place, found
+
+
+def check_store(path: Path, say: Say = print) -> zarr.Group:
+    """Check a found store as the command does: a zip against the published sha256 (one placed
+    by hand is checked like a download), then every store by opening it."""
+    if path.is_file():
+        if (got := sha256_of(path)) != ZIP_SHA256:
+            raise ValueError(f"{path.resolve()} has sha256 {got} ({path.stat().st_size:,} bytes), "
+                             f"expected {ZIP_SHA256} ({ZIP_BYTES:,} bytes): it is not the "
+                             f"published {ZIP_NAME}; delete it and run this again, or replace "
+                             "it with a good copy")
+        say(f"sha256 {got} matches the published zip")
+    else:
+        say("a directory store has no published sha256: checking it by opening it")
+    root = open_pusht_zarr(path)
+    ends = read_array(root["meta/episode_ends"], str(path))
+    say(f"ok: {path.resolve()}: {len(ends)} episodes, {int(ends[-1]):,} frames")
+    return root
+
+
+def fetch_and_check(data: str | os.PathLike | None = None, check_only: bool = False,
+                    downloader: Downloader | None = None, say: Say = print) -> Path:
+    """The command's work: check the store found, else say where it will go and download it
+    (unless ``check_only``), then check it. Returns the store's path."""
+    source, place, found = locate(data)
+    if found is not None:
+        say(f"found a Push-T store at {found.resolve()} ({source}): checking it, not downloading")
+    else:
+        say(f"no Push-T store in {place.resolve()} ({source}); it goes to "
+            f"{place.resolve() / ZIP_NAME}: {ZIP_BYTES:,} bytes, sha256 {ZIP_SHA256}")
+        if check_only:
+            raise FileNotFoundError(f"--check-only: nothing downloaded. Put {ZIP_NAME} "
+                                    f"({ZIP_BYTES:,} bytes, sha256 {ZIP_SHA256}) in "
+                                    f"{place.resolve()}, or point ${ENV_VAR} at a folder "
+                                    "holding it")
+        found = download_pusht(place, downloader=downloader, say=say)
+    check_store(found, say)
+    return found
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m dp_tutorial.store",
+        description=f"Fetch the Push-T demonstrations ({ZIP_NAME}, {ZIP_BYTES / 1e6:.1f} MB) "
+                    "once, ahead of training, and check them: the zip's sha256, then every "
+                    "array, chunk and episode. A store already found is checked, not fetched "
+                    "again.")
+    parser.add_argument("--data", metavar="PATH",
+                        help="the store, or the folder to look in and download into (default: "
+                             f"${ENV_VAR}, then {DEFAULT_DATA_DIR})")
+    parser.add_argument("--check-only", action="store_true",
+                        help="never download: check the store found, or say where to put one")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None, downloader: Downloader | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        # Flushed: gdown's bar goes to stderr, and a log of both must keep their order.
+        fetch_and_check(args.data, args.check_only, downloader,
+                        say=lambda line: print(line, flush=True))
+    except KeyboardInterrupt:
+        print("\ninterrupted: a partial download is never kept", file=sys.stderr)
+        return 130
+    except (OSError, ValueError, ImportError) as error:  # each says what to do, in its message
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,8 +1,9 @@
 """store.py: opening both store forms, the layout, dtype, shape and completeness checks, damaged
 stores named in one line, finding the data and downloading it atomically with a fake
-downloader."""
+downloader, and the ``python -m dp_tutorial.store`` command that fetches and checks it."""
 
 import hashlib
+import os
 import subprocess
 import sys
 import zipfile
@@ -161,10 +162,161 @@ def test_download_of_the_real_zip_then_opens(no_local_data, zarr_zip):
     assert get_data_path(downloader=pytest.fail) == path  # found next time, no second download
 
 
+def test_a_download_says_what_how_big_and_where_before_it_starts(no_local_data, capsys):
+    announced = []
+
+    def fetch(file_id, destination):
+        announced.append(capsys.readouterr().err)  # what was said before the first byte
+        destination.write_bytes(b"not the zip")
+
+    with pytest.raises(ValueError, match="sha256"):
+        get_data_path(downloader=fetch)  # as the first training does
+    line = announced[0]
+    assert line.count("\n") == 1 and "Push-T demonstrations" in line and "Google Drive" in line
+    assert f"{S.ZIP_BYTES / 1e6:.1f} MB" in line
+    assert str((no_local_data / S.ZIP_NAME).resolve()) in line
+    with pytest.raises(ValueError):
+        download_pusht(no_local_data, downloader=fetch, say=None)
+    assert announced[1] == ""  # say=None silences it
+
+
+def test_a_failed_gdown_leaves_no_partial_file_and_says_why_in_one_line(tmp_path, monkeypatch):
+    class FakeGdown:  # gdown 7 keeps a failed transfer's bytes beside the output
+        @staticmethod
+        def download(id, output, quiet):
+            Path(f"{output}1a2b3c4d.gdown.part").write_bytes(b"half")
+            raise RuntimeError("Download is incomplete\nThe received bytes are kept in ...")
+
+    monkeypatch.setitem(sys.modules, "gdown", FakeGdown)
+    with pytest.raises(ConnectionError, match="RuntimeError: Download is incomplete$"):
+        S.gdown_download(S.GDRIVE_FILE_ID, tmp_path / "x.zip")
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.slow
 def test_gdown_is_imported_only_when_downloading():
     code = "import sys, dp_tutorial.dataset, dp_tutorial.store; assert 'gdown' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ---------------------------------------------------------------- the command
+
+
+def copy_of(zip_path: Path):
+    """A fake downloader that copies a zip, recording each call."""
+    def fetch(file_id, destination):
+        fetch.calls += 1
+        destination.write_bytes(zip_path.read_bytes())
+
+    fetch.calls = 0
+    return fetch
+
+
+def one_error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err, err
+    return err
+
+
+def test_the_command_fetches_into_a_folder_then_checks_and_next_time_only_checks(
+        zarr_zip, tmp_path, monkeypatch, capsys):
+    if S.sha256_of(zarr_zip) != S.ZIP_SHA256:
+        pytest.skip(f"{zarr_zip} was packed from the directory store, not the published zip")
+    monkeypatch.delenv(S.ENV_VAR, raising=False)
+    folder, fetch = tmp_path / "new" / "data", copy_of(zarr_zip)
+    assert S.main(["--data", str(folder)], downloader=fetch) == 0
+    out = capsys.readouterr().out
+    target = str((folder / S.ZIP_NAME).resolve())
+    assert f"goes to {target}: {S.ZIP_BYTES:,} bytes, sha256 {S.ZIP_SHA256}" in out
+    assert "matches the published zip" in out
+    assert f"ok: {target}: 206 episodes, 25,650 frames" in out.splitlines()[-1]
+    assert fetch.calls == 1 and sorted(p.name for p in folder.iterdir()) == [S.ZIP_NAME]
+    assert S.main(["--data", str(folder)], downloader=fetch) == 0
+    assert fetch.calls == 1 and "checking it, not downloading" in capsys.readouterr().out
+
+
+def test_the_command_checks_the_real_store_in_either_form(data_root, zarr_zip, monkeypatch,
+                                                          capsys):
+    monkeypatch.setenv(S.ENV_VAR, str(data_root))
+    assert S.main([], downloader=pytest.fail) == 0
+    assert "ok:" in capsys.readouterr().out
+    if S.sha256_of(zarr_zip) == S.ZIP_SHA256:
+        assert S.main(["--data", str(zarr_zip), "--check-only"], downloader=pytest.fail) == 0
+        out = capsys.readouterr().out
+        assert "matches the published zip" in out and "206 episodes, 25,650 frames" in out
+
+
+@pytest.mark.parametrize("how", ["--data", S.ENV_VAR, "data/"])
+def test_a_store_already_there_is_checked_not_downloaded(tiny_dir, how, monkeypatch, capsys):
+    monkeypatch.delenv(S.ENV_VAR, raising=False)
+    monkeypatch.setattr(S, "DEFAULT_DATA_DIR", tiny_dir.parent / "unused")
+    argv = ["--data", str(tiny_dir.parent)] if how == "--data" else []
+    if how == S.ENV_VAR:
+        monkeypatch.setenv(S.ENV_VAR, str(tiny_dir))
+    elif how == "data/":
+        monkeypatch.setattr(S, "DEFAULT_DATA_DIR", tiny_dir.parent)
+    assert S.main(argv, downloader=pytest.fail) == 0
+    out = capsys.readouterr().out
+    assert f"found a Push-T store at {tiny_dir.resolve()}" in out and "not downloading" in out
+    assert "no published sha256" in out  # a directory: checked by opening it
+    assert f"{len(TINY_LENGTHS)} episodes, {sum(TINY_LENGTHS)} frames" in out
+
+
+def test_offline_the_command_says_where_to_put_the_zip_in_one_line(tmp_path, monkeypatch,
+                                                                   capsys):
+    monkeypatch.delenv(S.ENV_VAR, raising=False)
+
+    def offline(file_id, destination):
+        raise ConnectionError("Failed to resolve 'drive.google.com'\n(a second line)")
+
+    assert S.main(["--data", str(tmp_path)], downloader=offline) == 1
+    err = one_error_line(capsys)
+    for fact in ("Offline?", S.ZIP_NAME, f"{S.ZIP_BYTES:,} bytes", S.ZIP_SHA256,
+                 str(tmp_path.resolve()), S.ENV_VAR, "drive.google.com"):
+        assert fact in err
+    assert list(tmp_path.iterdir()) == []
+    assert S.main(["--data", str(tmp_path), "--check-only"], downloader=pytest.fail) == 1
+    assert "nothing downloaded" in one_error_line(capsys)
+
+
+def test_a_zip_of_the_wrong_sha256_is_reported_not_opened_nor_deleted(tmp_path, monkeypatch,
+                                                                      capsys):
+    monkeypatch.delenv(S.ENV_VAR, raising=False)
+    placed = tmp_path / S.ZIP_NAME
+    placed.write_bytes(b"a zip obtained elsewhere" * 100)
+    assert S.main(["--data", str(tmp_path)], downloader=pytest.fail) == 1
+    err = one_error_line(capsys)
+    assert f"sha256 {S.sha256_of(placed)} (2,400 bytes), expected {S.ZIP_SHA256}" in err
+    assert str(placed.resolve()) in err and placed.exists()  # the user's file: theirs to delete
+
+
+def test_a_corrupt_download_fails_the_command_and_keeps_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv(S.ENV_VAR, raising=False)
+
+    def html_page(file_id, destination):
+        destination.write_text("<html>quota exceeded</html>")
+
+    assert S.main(["--data", str(tmp_path)], downloader=html_page) == 1
+    assert "nothing was kept" in one_error_line(capsys) and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    ("", "--data is empty"),
+    ("missing/pusht_cchi_v7_replay.zarr.zip", "does not exist"),
+])
+def test_the_command_refuses_a_bad_data_argument_in_one_line(tmp_path, data, message, capsys):
+    path = str(tmp_path / data) if data else data
+    assert S.main(["--data", path], downloader=pytest.fail) == 1
+    assert message in one_error_line(capsys)
+
+
+@pytest.mark.slow
+def test_the_command_runs_as_a_module_without_a_traceback(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != S.ENV_VAR}
+    done = subprocess.run([sys.executable, "-m", "dp_tutorial.store", "--data", str(tmp_path),
+                           "--check-only"], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 1 and str(tmp_path.resolve()) in done.stdout
+    assert done.stderr.startswith("error: --check-only") and done.stderr.count("\n") == 1
 
 
 # ---------------------------------------------------------------- damaged stores
