@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import logging
 import warnings
 
 import torch
@@ -248,6 +249,52 @@ def speed_up_training(policy: nn.Module) -> list[nn.Parameter]:
         unet._layout = (names, [p.shape for p in params], [p.numel() for p in params])
     rest = [p for p in policy.parameters() if id(p) not in in_unets]
     return [unet._flat[0] for unet in unets] + rest
+
+
+def _probe(x: torch.Tensor) -> torch.Tensor:
+    return F.mish(x) * 2
+
+
+@functools.cache
+def compiled_step_problem() -> str | None:
+    """Why the compiled training step cannot run on this machine, or None when it can.
+
+    inductor turns the step into C++ that it compiles with the machine's compiler; a Mac
+    without the Xcode tools, Windows without MSVC or a slim container has none. So a C++
+    compiler must be found, and a tiny function compiled with the step's options must run and
+    give eager's numbers (gradient included). Asked once per process.
+    """
+    # A CUDA build compiling for the CPU warns that it found no CUDA runtime: true, and no
+    # concern of a CPU step's, so a learner is not told it.
+    logging.getLogger("torch.utils.cpp_extension").setLevel(logging.ERROR)
+    try:
+        from torch._inductor.cpp_builder import get_cpp_compiler
+
+        compiler = get_cpp_compiler()
+    except ImportError:  # another torch layout: the test compile below still decides
+        compiler = "the C++ compiler"
+    except Exception as error:  # InvalidCxxCompiler
+        return f"no C++ compiler was found ({_first_line(error)})"
+    x = torch.linspace(-3, 3, 16, requires_grad=True)
+    try:
+        compiled = torch.compile(_probe, dynamic=False, options={"cpp_wrapper": True})
+        compiled(x).sum().backward()
+    except Exception as error:  # a compiler that cannot build torch's code, missing headers, ...
+        torch._dynamo.reset()
+        return f"a test compile with {compiler} failed ({_first_line(error)})"
+    eager_x = x.detach().requires_grad_()
+    expected = torch.autograd.grad(_probe(eager_x).sum(), eager_x)[0]
+    if not torch.allclose(x.grad, expected, rtol=1e-4, atol=1e-5):
+        return f"a test compile with {compiler} gave wrong gradients"
+    return None
+
+
+def _first_line(error: BaseException) -> str:
+    """The root cause's type and first line (dynamo wraps it in BackendCompilerFailed)."""
+    while (inner := getattr(error, "inner_exception", None) or error.__cause__) is not None:
+        error = inner
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return f"{type(error).__name__}: {lines[0][:160]}" if lines else type(error).__name__
 
 
 # -----------------------------------------------------------------------------------------------

@@ -29,7 +29,7 @@ import torch
 
 from dp_tutorial.env import DEMO_END_COVERAGE, MAX_EPISODE_STEPS, PushTEnv
 from dp_tutorial.files import CorruptFileError, atomic_write_json
-from dp_tutorial.machine import pick_device, use_idle_cores
+from dp_tutorial.machine import pick_device, set_threads
 from dp_tutorial.policy import SAMPLERS, SPACINGS, DiffusionPolicy, stack_observations
 from dp_tutorial.runs import FolderInUse, HelpFormatter, RunFolder, library_versions, progress_bar
 from dp_tutorial.video import write_gif, write_mp4
@@ -330,8 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
     add("--raw", action="store_true", help="use the raw instead of the EMA weights")
     add("--int8", action="store_true",
         help="run the UNet with int8 weights (CPU only; faster at small batches)")
-    add("--device", help="cuda, cuda:N, mps or cpu (default: the best available)")
-    add("--threads", type=int, help="CPU threads (default: the cores idle at the start)")
+    add("--device", help="cuda, cuda:N, mps or cpu (default: CUDA when available, else the "
+        "CPU; docs/results.md's figures were measured on the CPU)")
+    add("--threads", type=int, help="CPU threads (default: $OMP_NUM_THREADS, else the usable "
+        "cores, at most torch's default; under a busy neighbour 1 can be faster)")
     add("--overwrite", action="store_true", help="replace an existing evaluation in --out")
     add("--no-progress", action="store_true", help="hide the progress bar")
     return parser
@@ -347,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
                          action_horizon=args.action_horizon, videos=args.videos, seed=args.seed)
         device = pick_device(args.device)
         if device.type == "cpu":
-            use_idle_cores(args.threads)
+            set_threads(args.threads)
         policy = DiffusionPolicy.load(args.ckpt, use_ema=not args.raw).to(device)
         if args.int8:
             from dp_tutorial.cpu_speed import to_int8  # opt-in: CPU latency only

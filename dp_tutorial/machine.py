@@ -1,87 +1,81 @@
-"""Where to run: the torch device, and how many CPU threads to use, the cores that are idle now
-(a leaf: torch and the standard library).
+"""Where to run: the torch device, and how many CPU threads to use (a leaf: torch and the
+standard library).
 
-The device is the one asked for (checked), else CUDA, then Apple's MPS, then the CPU. torch's
-default thread count takes every core; beside another busy process its pool then waits on a
-thread that is not running, and a training step or a denoising plan becomes several times
-slower than with one thread fewer (docs/benchmarks.md measures it). So training, evaluation
-and the notebooks ask for the cores idle over a fifth of a second (``/proc/stat``); where that
-file does not exist (macOS, Windows) they keep torch's choice.
+The device is the one asked for (checked), else CUDA when it is there, else the CPU; Apple's MPS
+only when asked, since no figure of this project was measured on it (the ``cpu`` and ``tiny``
+presets ask for the CPU, where theirs were). The thread count is the one asked for, else
+``$OMP_NUM_THREADS``, else the cores this process may use, at most as many as torch would take.
+It is fixed by the machine, not by how busy it is now: one thread and two round differently,
+so the same command gives the same result whatever else runs. Beside a busy process torch's
+pool waits on a thread that is not running and a step can become several times slower
+(docs/benchmarks.md measures it); there ``--threads 1`` can be the faster choice.
 """
 
 from __future__ import annotations
 
 import os
-import time
+import sys
 
 import torch
 
-
-def _cpu_times() -> tuple[int, int] | None:
-    """(idle, total) jiffies of all CPUs since boot, or None where /proc/stat is missing."""
-    try:
-        with open("/proc/stat") as f:
-            fields = [int(v) for v in f.readline().split()[1:]]
-    except (OSError, ValueError):
-        return None
-    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
-    return idle, sum(fields[:8])
+# torch's own choice (the physical cores, or $OMP_NUM_THREADS), read before anything here sets it
+_TORCH_DEFAULT_THREADS = torch.get_num_threads()
 
 
 def usable_cores() -> int:
-    """The cores this process may run on (its affinity), at least 1."""
+    """The cores this process may run on (its affinity, else all of them), at least 1."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # macOS, Windows
         return max(1, os.cpu_count() or 1)
 
 
-def idle_cores(seconds: float = 0.2) -> float | None:
-    """How many cores were idle over the next ``seconds`` (0.0 to the core count), or None
-    where it cannot be measured."""
-    before = _cpu_times()
-    if before is None:
-        return None
-    time.sleep(seconds)
-    after = _cpu_times()
-    total = after[1] - before[1]
-    if total <= 0:
-        return None
-    return (os.cpu_count() or 1) * (after[0] - before[0]) / total
+def default_threads() -> int:
+    """``$OMP_NUM_THREADS`` if set, else the usable cores, at most torch's default count."""
+    value = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if value:
+        try:  # OpenMP allows a count per nesting level ("4,2"): torch's pool is the first
+            threads = int(value.split(",")[0])
+        except ValueError:
+            threads = 0
+        if threads < 1:
+            raise ValueError(f"OMP_NUM_THREADS={value!r}; expected an integer >= 1")
+        return threads
+    return max(1, min(usable_cores(), _TORCH_DEFAULT_THREADS))
 
 
 def choose_threads(requested: int | None = None) -> int:
-    """``requested`` (checked), else ``$OMP_NUM_THREADS`` if set (torch honours it), else the
-    idle usable cores now (at least 1), else torch's own choice."""
-    if requested is not None:
-        if isinstance(requested, bool) or not isinstance(requested, int) or requested < 1:
-            raise ValueError(f"threads={requested!r}; expected an integer >= 1")
-        return requested
-    if os.environ.get("OMP_NUM_THREADS"):
-        return torch.get_num_threads()
-    idle = idle_cores()
-    if idle is None:
-        return torch.get_num_threads()
-    return max(1, min(usable_cores(), round(idle)))
+    """``requested`` (checked), else :func:`default_threads`."""
+    if requested is None:
+        return default_threads()
+    if isinstance(requested, bool) or not isinstance(requested, int) or requested < 1:
+        raise ValueError(f"threads={requested!r}; expected an integer >= 1")
+    return requested
 
 
-def use_idle_cores(requested: int | None = None) -> int:
+def set_threads(requested: int | None = None) -> int:
     """Set torch's thread count to :func:`choose_threads` and return it."""
     threads = choose_threads(requested)
     torch.set_num_threads(threads)
     return threads
 
 
+def mps_available() -> bool:
+    """Whether this torch has Apple's MPS backend and it works here."""
+    return getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
+
+
 def pick_device(requested: str | None = None) -> torch.device:
-    """``requested`` (checked: it must exist here), else CUDA, then Apple's MPS, then the CPU."""
-    mps = getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()
+    """``requested`` (checked: it must exist here), else CUDA when available, else the CPU. MPS,
+    only when requested, prints a one-line note that it is unmeasured here."""
     if not requested:
-        return torch.device("cuda" if torch.cuda.is_available() else "mps" if mps else "cpu")
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
         device = torch.device(requested)
     except (RuntimeError, ValueError):
         raise ValueError(f"device={requested!r} is not a torch device; expected cpu, cuda, "
                          "cuda:N or mps") from None
+    mps = mps_available()
     available = {"cpu": True, "cuda": torch.cuda.is_available(), "mps": mps}
     if not available.get(device.type, False):
         raise ValueError(f"device={requested!r} is not available here (torch "
@@ -90,4 +84,7 @@ def pick_device(requested: str | None = None) -> torch.device:
     if device.type == "cuda" and device.index is not None \
             and device.index >= torch.cuda.device_count():
         raise ValueError(f"device={requested!r}: only {torch.cuda.device_count()} CUDA devices")
+    if device.type == "mps":
+        print("note: MPS is unmeasured in this project: results and speed may differ from the "
+              "documented CPU and CUDA figures", file=sys.stderr)
     return device

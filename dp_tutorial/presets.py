@@ -37,8 +37,8 @@ class TrainConfig:
     max_episodes: int | None = None  # None: all 206 demonstrations
     val_ratio: float = 0.02  # episodes held out for a validation loss (paper: 2%)
     data: str | None = None  # store path; None: $DP_TUTORIAL_DATA, then data/, then download
-    device: str | None = None  # None: CUDA, then MPS, then CPU
-    threads: int | None = None  # CPU threads; None: the cores idle when the run starts
+    device: str | None = None  # None: CUDA when available, else the CPU (MPS only when asked)
+    threads: int | None = None  # CPU threads; None: $OMP_NUM_THREADS, else the usable cores
     cpu_speed: bool = False  # the compiled time-major UNet step (cpu_speed.speed_up_training)
     eval_every: int = 0  # epochs between short rollouts of the EMA policy (0: none)
     eval_episodes: int = 20  # episodes of each of those, on seeds outside the test range
@@ -83,7 +83,7 @@ def make_config(preset: str, obs_type: str, out: str, policy: dict | None = None
         sizes = dict(down_dims=(16, 32, 64), diffusion_step_embed_dim=16, n_layer=2, n_head=2,
                      n_emb=32, num_inference_steps=4, crop_shape=(84, 84) if image else None)
         settings = dict(epochs=2, batch_size=16, max_episodes=3, val_ratio=0.34, save_every=1,
-                        warmup_steps=5)
+                        warmup_steps=5, device="cpu")
     elif preset == "cpu":  # the best policy a 2-core CPU trains in 20 minutes (docs/results.md)
         # A narrow UNet: in a fixed time more optimizer steps beat width, and steps lifted
         # success more than any other choice (docs/ablations.md); few steps want a larger
@@ -91,7 +91,8 @@ def make_config(preset: str, obs_type: str, out: str, policy: dict | None = None
         # stochastic sampling beat DDIM here.
         sizes = dict(down_dims=(32, 64, 128), diffusion_step_embed_dim=64, n_layer=4, n_head=4,
                      n_emb=128, sampler="ddpm", num_inference_steps=100)
-        settings = dict(epochs=84, batch_size=64, lr=5e-4, save_every=3, cpu_speed=True)
+        settings = dict(epochs=84, batch_size=64, lr=5e-4, save_every=3, cpu_speed=True,
+                        device="cpu")  # where its figures were measured; --device overrides
     else:  # the Colab's sizes (the transformer's: the official low-dim Push-T config)
         sizes = dict(crop_shape=None)
         settings = dict(epochs=100, batch_size=64 if image else 256, save_every=10)

@@ -30,10 +30,14 @@ from dp_tutorial.files import atomic_write, atomic_write_text, remove_own_temps
 from dp_tutorial.policy import PolicyConfig, check_compatible, read_checkpoint
 from dp_tutorial.presets import TrainConfig
 
-try:  # POSIX; elsewhere a folder is not locked (one process per folder is then up to you)
+try:  # POSIX: flock on the folder itself, so the lock adds no file to it
     import fcntl
-except ImportError:  # pragma: no cover - Windows
+except ImportError:  # pragma: no cover - Windows: filelock's OS lock on LOCK_FILE instead
     fcntl = None
+
+# The lock's file where there is no fcntl: a dot-name no run file or pattern matches, so it is
+# never taken for a run, listed, or cleaned up as a temporary (a kill -9 may leave it; harmless).
+LOCK_FILE = ".dp-lock"
 
 MODES = ("new", "overwrite", "resume")
 
@@ -60,6 +64,7 @@ class RunFolder:
         self.path, self.files, self.mode = Path(path), tuple(files), mode
         self.flag, self.kind = flag, kind
         self._fd: int | None = None
+        self._file_lock = None  # a filelock.FileLock, where fcntl is missing
 
     @property
     def marker(self) -> Path:
@@ -103,21 +108,34 @@ class RunFolder:
         return False
 
     def _lock(self) -> None:
+        """Hold the folder exclusively; both ways are OS locks, released when the process dies."""
+        in_use = FolderInUse(f"{self.path} is in use by another training or evaluation; wait "
+                             f"for it to finish or choose another {self.flag}")
         if fcntl is None:
+            import filelock  # only here: POSIX does without it
+
+            lock = filelock.FileLock(self.path / LOCK_FILE, timeout=0)
+            try:
+                lock.acquire()
+            except filelock.Timeout:
+                raise in_use from None
+            self._file_lock = lock
             return
         fd = os.open(self.path, os.O_RDONLY)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise FolderInUse(f"{self.path} is in use by another training or evaluation; wait "
-                              f"for it to finish or choose another {self.flag}") from None
+            raise in_use from None
         self._fd = fd
 
     def _unlock(self) -> None:
         if self._fd is not None:
             os.close(self._fd)  # closing the descriptor releases the lock
             self._fd = None
+        if self._file_lock is not None:
+            self._file_lock.release()
+            self._file_lock = None
 
 
 class StopRequest:
@@ -238,6 +256,10 @@ def resumed_config(checkpoint: dict, requested: TrainConfig, path: Path) -> Trai
     if differ:
         raise ValueError("--resume continues a run with its own settings; these differ: "
                          + "; ".join(differ) + ". Drop them, or start a new run in another --out")
+    if None not in (saved.threads, requested.threads) and saved.threads != requested.threads \
+            and int(os.environ.get("RANK", "0")) == 0:  # one and two threads round differently
+        print(f"note: --threads {requested.threads} (the run's is {saved.threads}): the resumed "
+              "losses will no longer match the uninterrupted run bit for bit", file=sys.stderr)
     return dataclasses.replace(saved, **{k: getattr(requested, k) for k in RESUMABLE
                                          if getattr(requested, k) is not None})
 

@@ -33,7 +33,7 @@ from dp_tutorial import runs
 from dp_tutorial.dataset import PushTImageDataset, PushTStateDataset, make_dataloader
 from dp_tutorial.distributed import Processes, start_processes
 from dp_tutorial.files import CorruptFileError, atomic_write_json
-from dp_tutorial.machine import use_idle_cores
+from dp_tutorial.machine import set_threads
 from dp_tutorial.policy import (
     NETWORKS,
     OBJECTIVES,
@@ -104,6 +104,20 @@ class ProcessFailed(RuntimeError):
     """Another process of a data-parallel run failed; the main process has said so."""
 
 
+class CompileFailed(RuntimeError):
+    """The compiled step did not build here; the run starts again with the eager one."""
+
+
+def compile_cache() -> str:
+    """Where torch keeps compiled code between runs (``$TORCHINDUCTOR_CACHE_DIR`` moves it)."""
+    try:
+        from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+        return cache_dir()
+    except ImportError:  # another torch layout
+        return os.environ.get("TORCHINDUCTOR_CACHE_DIR", "torch's cache folder")
+
+
 class Interrupted(KeyboardInterrupt):
     """Training stopped on request, after writing a checkpoint that ``--resume`` continues."""
 
@@ -117,7 +131,7 @@ class Trainer:
     every step's loss so far, the per-epoch ``history``."""
 
     def __init__(self, cfg: TrainConfig, procs: Processes, device: torch.device,
-                 checkpoint: dict | None = None):
+                 checkpoint: dict | None = None, compiled: bool = True):
         self.cfg, self.procs, self.device = cfg, procs, device
         self.train_set, self.val_set = build_datasets(cfg, checkpoint and checkpoint["stats"])
         if checkpoint is not None:
@@ -133,7 +147,8 @@ class Trainer:
         torch.manual_seed(cfg.seed)  # the initial weights
         self.policy = DiffusionPolicy(cfg.policy, self.train_set.stats).to(device)
         self.ema_policy = frozen_copy(self.policy)  # the EMA writes its weights here
-        if cfg.cpu_speed and device.type == "cpu" and procs.world == 1:
+        self.compiled = compiled and self.compiled_step_runs_here()
+        if self.compiled:
             from dp_tutorial.cpu_speed import speed_up_training  # opt-in: CPU speed only
 
             self.params = speed_up_training(self.policy)
@@ -154,6 +169,47 @@ class Trainer:
         self.step, self.losses, self.history = 0, [], []
         if checkpoint is not None:
             self.restore(checkpoint)
+
+    def compiled_step_runs_here(self) -> bool:
+        """Whether to train with ``cpu_speed``'s compiled step: the config opts in, one CPU
+        process, and this machine can compile it (else one line says why, and the eager step
+        trains: the same function, rounded differently)."""
+        cfg = self.cfg
+        if not (cfg.cpu_speed and self.device.type == "cpu" and self.procs.world == 1):
+            return False
+        from dp_tutorial.cpu_speed import compiled_step_problem  # opt-in: CPU speed only
+
+        if (problem := compiled_step_problem()) is None:
+            return True
+        self.say(f"note: training with the eager step, since {problem}. It trains the same "
+                 "policy, slower (docs/benchmarks.md), its losses rounded differently from the "
+                 "compiled step's")
+        return False
+
+    def say(self, line: str) -> None:
+        """One line for the learner, from the main process only."""
+        if self.procs.is_main:
+            print(line, flush=True)
+
+    def warm_up(self) -> None:
+        """Compile the step before the progress bar starts, so that its rate and ETA come
+        from steady steps: a forward and backward on the first batch, whose gradients are
+        dropped (the weights, the optimizer and the EMA do not change; each step seeds its own
+        randomness)."""
+        self.say(f"compiling the training step for this CPU: once per machine and torch "
+                 f"version, 1-3 minutes on 2 cores the first time, seconds when cached "
+                 f"({compile_cache()})")
+        started = time.perf_counter()
+        rows = epoch_batches(len(self.train_set), self.cfg, 0)[:1]
+        batch = next(iter(make_dataloader(self.train_set, batches=rows)))
+        try:
+            self.model(batch, **self.procs.shared_noise(self.policy, self.cfg.batch_size)
+                       ).backward()
+        except Exception as error:  # the tiny probe passed, this graph did not compile
+            raise CompileFailed(str(error).strip().splitlines()[0][:200]) from error
+        finally:
+            self.optimizer.zero_grad(set_to_none=True)
+        self.say(f"compiled in {time.perf_counter() - started:.0f} s")
 
     def optimizer_groups(self) -> list[dict]:
         """AdamW's parameter groups: one for the UNet; the transformer's official two (decay on
@@ -290,11 +346,23 @@ def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False,
                 cfg = runs.resumed_config(checkpoint, cfg, folder.marker)
             else:
                 procs.on_main(folder.remove_old)  # an --overwrite, or a run that never saved
-            threads = use_idle_cores(cfg.threads) if device.type == "cpu" else None
+            threads = set_threads(cfg.threads) if device.type == "cpu" else None
             cfg = dataclasses.replace(cfg, threads=threads)  # a resume keeps it: same rounding
+            procs.on_main(lambda: print(
+                f"{'resuming' if resume else 'training'} {cfg.out}: the {cfg.preset} preset, "
+                f"{cfg.obs_type}, {cfg.policy.network}, {cfg.epochs} epochs on {device}"
+                + (f" with {threads} threads" if threads else ""), flush=True))
             trainer = Trainer(cfg, procs, device, checkpoint)
+            if trainer.compiled:
+                try:
+                    trainer.warm_up()
+                except CompileFailed as error:
+                    trainer.say(f"note: the compiled step failed to build ({error}); training "
+                                "with the eager step instead")
+                    trainer = Trainer(cfg, procs, device, checkpoint, compiled=False)
             del checkpoint  # its tensors now live in the modules
-            settings = {**cfg.to_dict(), "versions": runs.library_versions()}
+            settings = {**cfg.to_dict(), "versions": runs.library_versions(),
+                        "training_step": "compiled" if trainer.compiled else "eager"}
             procs.on_main(lambda: (runs.write_log(trainer.history, folder.path / LOG),
                                    atomic_write_json(folder.path / CONFIG, settings)))
             return trainer.fit(progress)
@@ -333,8 +401,10 @@ def build_parser() -> argparse.ArgumentParser:
             ("--lr", float, "the preset's learning rate"),
             ("--seed", int, "data order, noise and initial weights (default: 0)"),
             ("--data", str, "Push-T store or its folder (default: $DP_TUTORIAL_DATA, then data/)"),
-            ("--device", str, "cuda, cuda:N, mps or cpu (default: the best available)"),
-            ("--threads", int, "CPU threads (default: $OMP_NUM_THREADS, else the idle cores)"),
+            ("--device", str, "cuda, cuda:N, mps (unmeasured here) or cpu (default: the "
+                              "preset's: cpu for tiny and cpu, else CUDA when available)"),
+            ("--threads", int, "CPU threads (default: $OMP_NUM_THREADS, else the usable cores; "
+                               "beside a busy process fewer can be faster)"),
             ("--eval-every", int, "every N epochs, roll out the EMA policy on seeds outside the "
                                   "test range and log its success (default: 0, never)"),
             ("--eval-episodes", int, "episodes of each of those rollouts (default: 20)")):

@@ -39,11 +39,11 @@ import numpy as np
 import torch
 
 from dp_tutorial import smoke_mode
-from dp_tutorial.machine import use_idle_cores
+from dp_tutorial.machine import set_threads
 from dp_tutorial import two_paths as tp
 
 SMOKE = smoke_mode()
-THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
+THREADS = set_threads()  # fixed by the machine, not its load: reruns give the same numbers
 TASK = tp.TaskConfig()
 COLOURS = {tp.ABOVE: "tab:blue", tp.BELOW: "tab:green", tp.COLLIDES: "tab:red"}
 NAMES = {tp.ABOVE: "passes above", tp.BELOW: "passes below", tp.COLLIDES: "hits the obstacle"}

@@ -46,12 +46,12 @@ from IPython.display import display
 
 from dp_tutorial import env as pusht
 from dp_tutorial import smoke_mode
-from dp_tutorial.machine import use_idle_cores
+from dp_tutorial.machine import set_threads
 from dp_tutorial.store import get_data_path, open_pusht_zarr
 from dp_tutorial.video import show_video, write_mp4
 
 SMOKE = smoke_mode()
-THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
+THREADS = set_threads()  # fixed by the machine, not its load: reruns give the same numbers
 OUT = Path(tempfile.mkdtemp(prefix="dp_tutorial_01_"))  # videos of this notebook
 WS = pusht.WORKSPACE_SIZE  # 512
 # Every workspace picture below: pixel centres at integer coordinates, as the renderer draws.

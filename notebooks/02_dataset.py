@@ -34,7 +34,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from dp_tutorial import smoke_mode
-from dp_tutorial.machine import use_idle_cores
+from dp_tutorial.machine import set_threads
 from dp_tutorial.dataset import (
     PushTImageDataset,
     PushTStateDataset,
@@ -48,7 +48,7 @@ from dp_tutorial.normalize import unnormalize_data
 from dp_tutorial.store import LAYOUT, get_data_path, open_pusht_zarr
 
 SMOKE = smoke_mode()
-THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
+THREADS = set_threads()  # fixed by the machine, not its load: reruns give the same numbers
 path = get_data_path()  # argument, then $DP_TUTORIAL_DATA, then data/, else download (31 MB)
 root = open_pusht_zarr(path)  # a directory store or the .zip, read-only
 print(path)

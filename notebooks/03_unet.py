@@ -35,7 +35,7 @@ import matplotlib.pyplot as plt
 import torch
 
 from dp_tutorial import smoke_mode
-from dp_tutorial.machine import use_idle_cores
+from dp_tutorial.machine import set_threads
 from dp_tutorial.unet import (
     ConditionalResidualBlock1D,
     ConditionalUnet1D,
@@ -46,7 +46,7 @@ from dp_tutorial.unet import (
 )
 
 SMOKE = smoke_mode()
-THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
+THREADS = set_threads()  # fixed by the machine, not its load: reruns give the same numbers
 torch.manual_seed(0)
 obs_horizon, pred_horizon, action_dim = 2, 16, 2
 

@@ -44,7 +44,7 @@ from pathlib import Path
 from IPython.display import Image, display
 
 from dp_tutorial import smoke_mode
-from dp_tutorial.machine import use_idle_cores
+from dp_tutorial.machine import set_threads
 from dp_tutorial.dataset import PushTImageDataset
 from dp_tutorial.evaluate import EvalConfig, rollout
 from dp_tutorial.store import get_data_path, open_pusht_zarr
@@ -59,7 +59,7 @@ from dp_tutorial.vision import (
 )
 
 SMOKE = smoke_mode()
-THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
+THREADS = set_threads()  # fixed by the machine, not its load: reruns give the same numbers
 torch.manual_seed(0)
 obs_horizon = 2
 EXTENT = (-0.5, 511.5, 511.5, -0.5)  # a 96-px frame drawn over the 512-px workspace

@@ -39,7 +39,7 @@ from diffusers import DDPMScheduler
 from diffusers.training_utils import EMAModel
 
 from dp_tutorial import smoke_mode
-from dp_tutorial.machine import use_idle_cores
+from dp_tutorial.machine import set_threads
 from dp_tutorial.dataset import PushTStateDataset, make_dataloader
 from dp_tutorial.normalize import unnormalize_data
 from dp_tutorial.store import get_data_path
@@ -47,7 +47,7 @@ from dp_tutorial.policy import DiffusionPolicy
 from dp_tutorial.train import make_config, train
 
 SMOKE = smoke_mode()
-THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
+THREADS = set_threads()  # fixed by the machine, not its load: reruns give the same numbers
 torch.manual_seed(0)
 dataset = PushTStateDataset(get_data_path(), obs_type="keypoints", max_episodes=4 if SMOKE else None)
 print(f"{len(dataset)} training windows; an item holds",

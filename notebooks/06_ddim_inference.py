@@ -46,7 +46,7 @@ from IPython.display import display
 from matplotlib.patches import Patch
 
 from dp_tutorial import smoke_mode
-from dp_tutorial.machine import use_idle_cores
+from dp_tutorial.machine import set_threads
 from dp_tutorial.colab import trained_policy
 from dp_tutorial.normalize import unnormalize_data
 from dp_tutorial.env import PushTEnv, to_body_frame, to_world_frame
@@ -56,7 +56,7 @@ from dp_tutorial.train import make_config, train
 from dp_tutorial.video import show_video, write_mp4
 
 SMOKE = smoke_mode()
-THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
+THREADS = set_threads()  # fixed by the machine, not its load: reruns give the same numbers
 ROOT = Path("..")  # the repository, seen from notebooks/
 workdir = Path(tempfile.mkdtemp(prefix="dp_tutorial_06_"))
 WORKSPACE = dict(extent=(0, 512, 512, 0))  # draw 512 x 512 frames in workspace pixels

@@ -43,14 +43,14 @@ import matplotlib.pyplot as plt
 import torch
 
 from dp_tutorial import smoke_mode
-from dp_tutorial.machine import use_idle_cores
+from dp_tutorial.machine import set_threads
 from dp_tutorial.env import PushTEnv
 from dp_tutorial.policy import DiffusionPolicy, as_batch, stack_observations
 from dp_tutorial.train import make_config, train
 from dp_tutorial.transformer import TransformerForDiffusion
 
 SMOKE = smoke_mode()
-THREADS = use_idle_cores()  # torch's default pool stalls when another process holds a core
+THREADS = set_threads()  # fixed by the machine, not its load: reruns give the same numbers
 ROOT = Path("..")  # the repository, seen from notebooks/
 torch.manual_seed(0)
 obs_horizon, pred_horizon, action_dim, keypoint_dim = 2, 16, 2, 20

@@ -278,3 +278,49 @@ def test_a_frozen_copy_gets_the_same_parameters_so_the_ema_reaches_the_encoder()
     EMAModel(params).copy_to(ema_params)
     trained, copied = policy.state_dict(), ema_policy.state_dict()
     assert all(torch.equal(trained[key], copied[key]) for key in trained)
+
+
+# ---------------------------------------------------------------- can the compiled step run here?
+
+
+@pytest.fixture
+def fresh_probe():
+    """``compiled_step_problem`` asked anew (it answers once per process)."""
+    from dp_tutorial.cpu_speed import compiled_step_problem
+
+    compiled_step_problem.cache_clear()
+    yield compiled_step_problem
+    compiled_step_problem.cache_clear()
+
+
+def test_the_probe_names_a_missing_compiler(monkeypatch, fresh_probe):
+    from torch._inductor import cpp_builder, exc
+
+    def no_compiler():
+        raise exc.InvalidCxxCompiler()
+
+    monkeypatch.setattr(cpp_builder, "get_cpp_compiler", no_compiler)
+    monkeypatch.setattr(torch, "compile", lambda *a, **k: pytest.fail("compiled without one"))
+    problem = fresh_probe()
+    assert problem.startswith("no C++ compiler was found") and "InvalidCxxCompiler" in problem
+    assert "\n" not in problem
+
+
+def test_the_probe_names_a_failing_compile(monkeypatch, fresh_probe):
+    def broken(*args, **kwargs):
+        def run(*a):
+            raise RuntimeError("fatal error: Python.h: No such file or directory\n(more)")
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken)
+    problem = fresh_probe()
+    assert "test compile" in problem and "Python.h" in problem and "\n" not in problem
+
+
+@pytest.mark.slow
+def test_the_probe_passes_where_a_compiler_is(fresh_probe):
+    import shutil
+
+    if not (shutil.which("g++") or shutil.which("c++") or shutil.which("clang++")):
+        pytest.skip("no C++ compiler on this machine: the compiled step is not available")
+    assert fresh_probe() is None

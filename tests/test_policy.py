@@ -342,7 +342,8 @@ def test_non_finite_observations_never_reach_the_network(keypoint_policy):
 
 def test_hub_format_round_trip_offline(keypoint_policy, tmp_path):
     folder = keypoint_policy.save_pretrained(tmp_path / "hub")
-    assert sorted(p.name for p in folder.iterdir()) == ["config.json", "model.safetensors"]
+    assert sorted(p.name for p in folder.iterdir()) == ["README.md", "config.json",
+                                                        "model.safetensors"]
     meta = json.loads((folder / "config.json").read_text())
     assert meta["config"]["obs_type"] == "keypoints" and set(meta["stats"]) == {"obs", "action"}
     again = DiffusionPolicy.from_pretrained(folder)

@@ -55,6 +55,76 @@ def losses(history):
     return [(h["epoch"], h["step"], h["train_loss"], h["val_loss"]) for h in history]
 
 
+# ---------------------------------------------------------------- compiled step or eager step
+
+
+def test_without_a_compiler_the_compiled_preset_trains_eagerly_and_says_why(synth, monkeypatch,
+                                                                              capsys):
+    import dp_tutorial.cpu_speed as cpu_speed
+
+    monkeypatch.setattr(cpu_speed, "compiled_step_problem",
+                        lambda: "no C++ compiler was found (InvalidCxxCompiler: none)")
+    monkeypatch.setattr(cpu_speed, "speed_up_training", lambda p: pytest.fail("compiled"))
+    cfg = synth(cpu_speed=True, epochs=1)
+    assert train(cfg, progress=False)[-1]["epoch"] == 1
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].startswith(f"training {cfg.out}: the tiny preset")
+    notes = [line for line in out.splitlines() if line.startswith("note:")]
+    assert len(notes) == 1 and "eager step, since no C++ compiler was found" in notes[0]
+    assert json.loads((Path(cfg.out) / "config.json").read_text())["training_step"] == "eager"
+
+
+def test_a_step_that_fails_to_compile_restarts_the_run_eagerly(synth, monkeypatch, capsys):
+    import dp_tutorial.cpu_speed as cpu_speed
+
+    monkeypatch.setattr(cpu_speed, "compiled_step_problem", lambda: None)
+    monkeypatch.setattr(cpu_speed, "speed_up_training", lambda p: list(p.parameters()))
+
+    def warm_up(trainer):
+        raise train_mod.CompileFailed("CppCompileError: C++ compile error")
+
+    monkeypatch.setattr(train_mod.Trainer, "warm_up", warm_up)
+    cfg = synth(cpu_speed=True, epochs=1)
+    eager = synth(name="eager", epochs=1)
+    assert losses(train(cfg, progress=False)) == losses(train(eager, progress=False))
+    assert "compiled step failed to build (CppCompileError" in capsys.readouterr().out
+    assert json.loads((Path(cfg.out) / "config.json").read_text())["training_step"] == "eager"
+
+
+@pytest.mark.slow
+def test_the_warm_up_compile_changes_no_result(synth, monkeypatch, capsys):
+    """The compile before the bar is a forward and backward whose gradients are dropped."""
+    from dp_tutorial.cpu_speed import compiled_step_problem
+
+    if compiled_step_problem() is not None:
+        pytest.skip(f"the compiled step cannot run here: {compiled_step_problem()}")
+    warmed = train(synth(name="warmed", cpu_speed=True, epochs=1), progress=False)
+    assert "compiling the training step" in capsys.readouterr().out
+    monkeypatch.setattr(train_mod.Trainer, "warm_up", lambda trainer: None)
+    cold = train(synth(name="cold", cpu_speed=True, epochs=1), progress=False)
+    assert losses(warmed) == losses(cold)
+
+
+@pytest.mark.slow
+def test_the_cpu_preset_trains_with_no_compiler_on_the_path(data_root, tmp_path):
+    """The README's main job where no C++ compiler exists: a real process whose PATH holds
+    none (the cpu preset, one epoch of a few episodes)."""
+    bare = tmp_path / "bin"
+    bare.mkdir()
+    (bare / "python").symlink_to(sys.executable)
+    script = ("from dp_tutorial.presets import make_config; from dp_tutorial.train import train; "
+              f"train(make_config('cpu', 'keypoints', {str(tmp_path / 'run')!r}, epochs=1, "
+              f"max_episodes=6, data={str(data_root)!r}), progress=False)")
+    env = {**os.environ, "PATH": str(bare), "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache")}
+    env.pop("CXX", None)
+    done = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "note: training with the eager step, since no C++ compiler was found" in done.stdout
+    assert "Traceback" not in done.stderr
+    assert (tmp_path / "run" / "last.pt").is_file()
+
+
 # ---------------------------------------------------------------- a run and its files
 
 
@@ -466,8 +536,9 @@ def test_no_data_and_no_network_is_one_line(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(store, "gdown_download", offline)
     assert main(["--preset", "tiny", "--out", str(tmp_path / "r"), "--no-progress"]) == 1
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "Offline?" in err
+    announce, *error = capsys.readouterr().err.splitlines()  # what, how big, where; then why
+    assert announce.startswith("downloading the Push-T demonstrations (31.1 MB")
+    assert len(error) == 1 and "Offline?" in error[0]
 
 
 def test_a_policy_file_without_training_state_is_not_resumed(synth, capsys):
