@@ -91,18 +91,17 @@ def test_a_step_that_fails_to_compile_restarts_the_run_eagerly(synth, monkeypatc
     assert json.loads((Path(cfg.out) / "config.json").read_text())["training_step"] == "eager"
 
 
-@pytest.mark.slow
-def test_the_warm_up_compile_changes_no_result(synth, monkeypatch, capsys):
-    """The compile before the bar is a forward and backward whose gradients are dropped."""
-    from dp_tutorial.cpu_speed import compiled_step_problem
+def test_the_warm_up_before_the_bar_changes_no_result(synth, monkeypatch, capsys):
+    """The compile before the bar is a forward and backward whose gradients are dropped: with
+    the step left eager (its invariance is the point, not the compiler), a run that warms up
+    repeats one that does not, bit for bit."""
+    import dp_tutorial.cpu_speed as cpu_speed
 
-    if compiled_step_problem() is not None:
-        pytest.skip(f"the compiled step cannot run here: {compiled_step_problem()}")
+    monkeypatch.setattr(cpu_speed, "compiled_step_problem", lambda: None)
+    monkeypatch.setattr(cpu_speed, "speed_up_training", lambda p: list(p.parameters()))
     warmed = train(synth(name="warmed", cpu_speed=True, epochs=1), progress=False)
     assert "compiling the training step" in capsys.readouterr().out
-    monkeypatch.setattr(train_mod.Trainer, "warm_up", lambda trainer: None)
-    cold = train(synth(name="cold", cpu_speed=True, epochs=1), progress=False)
-    assert losses(warmed) == losses(cold)
+    assert losses(warmed) == losses(train(synth(name="plain", epochs=1), progress=False))
 
 
 @pytest.mark.slow
