@@ -13,7 +13,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tiny_policies import TINY, low_dim_stats
 
-import dp_tutorial.policy as policy_module
+import dp_tutorial.hub as hub
 from dp_tutorial.files import CorruptFileError, temp_path_for
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
 
@@ -66,7 +66,7 @@ def test_a_save_killed_before_its_config_leaves_a_pair_that_is_refused(tmp_path,
     def killed(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(policy_module, "atomic_write_json", killed)  # config.json is written last
+    monkeypatch.setattr(hub, "atomic_write_json", killed)  # config.json is written last
     with pytest.raises(KeyboardInterrupt):
         tiny_policy(1).save_pretrained(folder)
     monkeypatch.undo()
@@ -197,7 +197,7 @@ def test_non_finite_weights_are_refused_naming_the_first(saved):
         weights[name].view(-1)[0] = float("nan")
     save_file(weights, str(path), metadata={"format": "pt", "dp_tutorial_format": "2"})
     meta = json.loads((saved / "config.json").read_text())
-    meta["weights_sha256"] = policy_module._sha256(path)
+    meta["weights_sha256"] = hub._sha256(path)
     (saved / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError) as error:
         DiffusionPolicy.from_pretrained(saved)

@@ -11,7 +11,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "dp_tutorial"
 LEAVES = ("env", "video", "unet", "transformer", "vision", "normalize", "store", "dataset",
           "files", "two_paths", "horizons", "embeddings", "machine")
-COMPOSING = ("policy", "runs", "distributed", "presets", "train", "evaluate")
+COMPOSING = ("policy", "hub", "runs", "distributed", "presets", "train", "evaluate")
 OPTIONAL = ("cpu_speed", "colab")
 CORE = ("policy", "unet")  # read like the paper: no int8, traces or tuned kernels
 SPEED_WORDS = (r"\bint8", r"quantiz", r"torch\.jit", r"tracedpershape", r"fbgemm", r"fastmish",
