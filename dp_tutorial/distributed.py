@@ -110,17 +110,67 @@ class Processes:
             dist.destroy_process_group()
 
 
+RANK_VARIABLES = ("RANK", "WORLD_SIZE", "LOCAL_RANK")  # torchrun sets them all, for every process
+RENDEZVOUS_VARIABLES = ("MASTER_ADDR", "MASTER_PORT")  # and these, where the processes meet
+
+
+def torchrun_ranks() -> tuple[int, int, int]:
+    """``(rank, world size, local rank)`` from torchrun's variables; ``(0, 1, 0)`` when none is
+    set. Raises a one-line ValueError when only some are set (a stray export, another launcher)
+    or a value is no integer or out of range."""
+    values = {name: os.environ.get(name) or None for name in RANK_VARIABLES}
+    if all(value is None for value in values.values()):
+        return 0, 1, 0
+    _require(RANK_VARIABLES)
+    if bad := [name for name, value in values.items() if not value.strip().isdecimal()]:
+        raise ValueError(f"{', '.join(bad)} must be whole numbers (as torchrun sets them), got "
+                         f"{_shown(values)}")
+    rank, world, local = (int(values[name]) for name in RANK_VARIABLES)
+    if not 0 <= local <= rank < world:
+        raise ValueError(f"torchrun's variables are out of range: {_shown(values)}; expected "
+                         "0 <= LOCAL_RANK <= RANK < WORLD_SIZE")
+    if world > 1:
+        _require(RANK_VARIABLES + RENDEZVOUS_VARIABLES)
+    return rank, world, local
+
+
+def is_main_process() -> bool:
+    """Whether this process should speak: rank 0, or any process whose torchrun variables are
+    broken (it is alone, and must say why it stops)."""
+    try:
+        return torchrun_ranks()[0] == 0
+    except ValueError:
+        return True
+
+
+def _require(names: tuple[str, ...]) -> None:
+    """Raise naming which of ``names`` are set and which are missing, unless all are set."""
+    values = {name: os.environ.get(name) or None for name in names}
+    if missing := [name for name, value in values.items() if value is None]:
+        given = {name: value for name, value in values.items() if value is not None}
+        raise ValueError(f"{_shown(given)} set but {', '.join(missing)} missing: torchrun sets "
+                         f"all of {', '.join(RANK_VARIABLES + RENDEZVOUS_VARIABLES)}; start "
+                         "with torchrun, or unset them for one process")
+
+
+def _shown(values: dict) -> str:
+    return ", ".join(f"{name}={value!r}" for name, value in values.items())
+
+
 def start_processes(requested_device: str | None) -> tuple[Processes, torch.device]:
     """Join the torchrun group when started by torchrun (its environment variables say so)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, world, local_rank = torchrun_ranks()
     if world == 1:
         return Processes(), pick_device(requested_device)
-    rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
     device = pick_device(requested_device)
     if device.index is not None:
         raise ValueError(f"--device {requested_device}: under torchrun each process takes the "
                          "GPU of its local rank; pass --device cuda (or leave it out)")
     if device.type == "cuda":
+        if local_rank >= torch.cuda.device_count():
+            raise ValueError(f"LOCAL_RANK={local_rank}, but this machine has "
+                             f"{torch.cuda.device_count()} CUDA device(s): start at most that "
+                             "many processes per machine (torchrun --nproc_per_node)")
         device = torch.device("cuda", local_rank)
         torch.cuda.set_device(device)
     if not dist.is_initialized():

@@ -6,8 +6,10 @@
 The paper's protocol by default: 50 episodes from seed 100000 (legacy reset order, as its test
 environments), at most 300 steps each; score = mean over episodes of the episode's best reward;
 success = coverage > 0.95 at some step. All unfinished environments share one `predict_action`
-call per decision, which is where batching pays: the network runs once for 50 environments.
-Rollouts record a trace per episode; one function then computes every metric from the traces.
+call per decision, which is where batching pays: the network runs once for 50 environments (at
+most ``MAX_BATCH`` at once, so that any number of episodes fits in memory; each episode draws
+its own noise, so its actions do not depend on the episodes beside it). Rollouts record a trace
+per episode; one function then computes every metric from the traces.
 (For one environment in your own loop, use ``policy.reset()`` and ``policy.select_action``.)
 """
 
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import json
 import math
 import shutil
 import sys
@@ -31,13 +34,22 @@ from dp_tutorial.env import DEMO_END_COVERAGE, MAX_EPISODE_STEPS, PushTEnv
 from dp_tutorial.files import CorruptFileError, atomic_write_json
 from dp_tutorial.machine import pick_device, set_threads
 from dp_tutorial.policy import SAMPLERS, SPACINGS, DiffusionPolicy, stack_observations
-from dp_tutorial.runs import FolderInUse, HelpFormatter, RunFolder, library_versions, progress_bar
+from dp_tutorial.runs import (
+    FolderInUse,
+    HelpFormatter,
+    RunFolder,
+    StopRequest,
+    library_versions,
+    printable_output,
+    progress_bar,
+)
 from dp_tutorial.video import write_gif, write_mp4
 
 PAPER_START_SEED = 100_000  # the paper's 50 test seeds are 100000 .. 100049
 SELECTION_START_SEED = 10_000  # seeds for choices made by rollouts: never the test range
 MAX_SEED = 2**32 - 1  # what the environment's start-state RNG accepts
 EVAL_FILES = ("metrics.json", "episode_*.mp4", "episode_*.gif")  # metrics.json first: the marker
+MAX_BATCH = 64  # environments rolled out at once (~200 KB each): the paper's 50 in one batch
 
 
 @dataclass
@@ -65,9 +77,11 @@ class EvalConfig:
             )
         if not 0 <= self.videos <= self.episodes:
             raise ValueError(f"videos={self.videos}; expected 0..episodes={self.episodes}")
-        if not 0 <= self.start_seed <= MAX_SEED - self.episodes + 1:
-            raise ValueError(f"start_seed={self.start_seed}; expected 0..{MAX_SEED} for every "
-                             f"one of the {self.episodes} episodes' seeds")
+        last = self.start_seed + self.episodes - 1
+        if self.start_seed < 0 or last > MAX_SEED:
+            raise ValueError(f"start_seed={self.start_seed} with episodes={self.episodes}: the "
+                             f"seeds {self.start_seed}..{last} must lie in 0..{MAX_SEED}, the "
+                             "seeds the environment accepts")
         if self.seed < 0:
             raise ValueError(f"seed={self.seed}; expected >= 0")
 
@@ -96,13 +110,26 @@ class Trace:
     success: bool = False
 
 
+def noise_seed(seed: int, env_seed: int) -> int:
+    """The seed of the diffusion noise of the episode on ``env_seed`` in an evaluation seeded
+    ``seed``: the same whichever episodes run beside it, or before it. The paper's first test
+    episode's is ``seed`` itself, so it draws as ``select_action`` with that seed."""
+    return (seed + (env_seed - PAPER_START_SEED) * 0x9E3779B97F4A7C15) % 2**64  # spread apart
+
+
 def rollout(policy: DiffusionPolicy, seeds: list[int], cfg: EvalConfig, record: set[int],
-            generator: torch.Generator, on_steps=None) -> tuple[list[Trace], dict]:
+            generator: torch.Generator | list[torch.Generator],
+            on_steps=None) -> tuple[list[Trace], dict]:
     """Roll out one environment per seed together; return their traces and recorded frames.
-    ``on_steps(n)`` is told of every ``n`` control steps done (or given up by an episode that
-    ended early), for a progress bar over ``len(seeds) * max_steps``."""
+    ``generator``: one per seed (each episode's own noise: its actions then do not depend on
+    the episodes beside it), or one that all share. ``on_steps(n)`` is told of every ``n``
+    control steps done (or given up by an episode that ended early), for a progress bar over
+    ``len(seeds) * max_steps``."""
     pcfg = dataclasses.replace(policy.config, action_horizon=cfg.action_horizon
                                or policy.config.action_horizon)  # checks the horizons
+    if not isinstance(generator, torch.Generator) and len(generator) != len(seeds):
+        raise ValueError(f"{len(generator)} generators for {len(seeds)} seeds; expected one "
+                         "per seed, or one for all")
     executed = pcfg.horizons.executed
     envs = [PushTEnv(obs_type=pcfg.obs_type, legacy=cfg.legacy) for _ in seeds]
     traces, histories, frames = [Trace(seed) for seed in seeds], [], {}
@@ -114,7 +141,9 @@ def rollout(policy: DiffusionPolicy, seeds: list[int], cfg: EvalConfig, record: 
     active = list(range(len(seeds)))
     while active:
         obs_batch = stack_observations([stack_observations(list(histories[i])) for i in active])
-        plan = policy.predict_action(obs_batch, generator=generator, **cfg.sampling())
+        rows = generator if isinstance(generator, torch.Generator) else \
+            [generator[i] for i in active]
+        plan = policy.predict_action(obs_batch, generator=rows, **cfg.sampling())
         plan = plan["action_pred"].cpu().numpy()  # (B_active, T, 2)
         still_active = []
         for row, i in enumerate(active):
@@ -143,6 +172,25 @@ def rollout(policy: DiffusionPolicy, seeds: list[int], cfg: EvalConfig, record: 
     for env in envs:
         env.close()
     return traces, frames
+
+
+def run_episodes(policy: DiffusionPolicy, cfg: EvalConfig,
+                 on_steps=None) -> tuple[list[dict], dict]:
+    """Every episode of ``cfg``, at most ``MAX_BATCH`` environments at once, each with its own
+    noise (:func:`noise_seed`): how they are batched changes no action beyond the network's
+    rounding at another batch size. Returns each episode's metrics (its trace is dropped, so
+    memory stays bounded) and the first ``cfg.videos`` episodes' frames."""
+    episodes, frames = [], {}
+    for first in range(0, cfg.episodes, MAX_BATCH):
+        indices = range(first, min(first + MAX_BATCH, cfg.episodes))
+        seeds = [cfg.start_seed + k for k in indices]
+        generators = [torch.Generator(device=policy.device).manual_seed(noise_seed(cfg.seed, s))
+                      for s in seeds]
+        record = {cfg.start_seed + k for k in indices if k < cfg.videos}
+        traces, recorded = rollout(policy, seeds, cfg, record, generators, on_steps)
+        episodes.extend(episode_metrics(trace) for trace in traces)
+        frames.update(recorded)
+    return episodes, frames
 
 
 # -----------------------------------------------------------------------------------------------
@@ -184,7 +232,11 @@ def episode_metrics(trace: Trace) -> dict:
 
 def metrics_from_traces(traces: list[Trace]) -> dict:
     """Every metric of an evaluation, from its traces alone."""
-    episodes = [episode_metrics(t) for t in traces]
+    return metrics_from_episodes([episode_metrics(t) for t in traces])
+
+
+def metrics_from_episodes(episodes: list[dict]) -> dict:
+    """Every metric of an evaluation, from its episodes' :func:`episode_metrics`."""
 
     def mean_of(key: str) -> float | None:
         values = [e[key] for e in episodes if e[key] is not None]
@@ -224,19 +276,27 @@ def compare_success(rate: float, other: float, episodes: int, other_episodes: in
 
 
 class EvaluationInterrupted(KeyboardInterrupt):
-    """Ctrl-C during an evaluation; the message says exactly what was written."""
+    """Ctrl-C or SIGTERM during an evaluation; the message says exactly what was written."""
+
+
+def check_selection_episodes(episodes: int, flag: str = "--eval-episodes") -> None:
+    """Refuse, naming ``flag``, a number of episodes that :func:`quick_success` would refuse:
+    checked before training starts rather than after its first epoch."""
+    most = MAX_SEED - SELECTION_START_SEED + 1
+    if not 1 <= episodes <= most:
+        raise ValueError(f"{flag} {episodes}: expected 1 to {most} (those rollouts take the "
+                         f"seeds from {SELECTION_START_SEED}, and the environment's end at "
+                         f"{MAX_SEED})")
 
 
 def quick_success(policy: DiffusionPolicy, episodes: int = 20, **settings) -> dict:
     """Success and score over ``episodes`` rollouts on seeds outside the test range, nothing
     written: for choices made while training (``train --eval-every``)."""
     cfg = EvalConfig(episodes=episodes, start_seed=SELECTION_START_SEED, videos=0, **settings)
-    generator = torch.Generator(device=policy.device).manual_seed(cfg.seed)
     was_training = policy.training
-    traces, _ = rollout(policy.eval(), [cfg.start_seed + k for k in range(episodes)], cfg,
-                        set(), generator)
+    episode_list, _ = run_episodes(policy.eval(), cfg)
     policy.train(was_training)
-    metrics = metrics_from_traces(traces)
+    metrics = metrics_from_episodes(episode_list)
     return {"success_rate": metrics["success_rate"], "mean_max_reward": metrics["mean_max_reward"]}
 
 
@@ -244,33 +304,38 @@ def evaluate(policy: DiffusionPolicy, cfg: EvalConfig | None = None, out: str | 
              progress: bool = True, overwrite: bool = False, record: dict | None = None) -> dict:
     """Run the protocol; write ``metrics.json`` (and videos of the first ``cfg.videos``
     episodes) to ``out`` when given. ``record``: more to note in the metrics (the CLI notes the
-    checkpoint and whether it ran int8)."""
+    checkpoint and whether it ran int8). Ctrl-C and SIGTERM stop it at the next plan, raising
+    :class:`EvaluationInterrupted`, which says what was written."""
     cfg = cfg or EvalConfig()
     # Every check before the first episode: a bad setting must not cost the rollouts.
     sampler = policy.make_sampler(cfg.num_inference_steps, cfg.sampler, cfg.timestep_spacing)
     dataclasses.replace(policy.config, action_horizon=cfg.action_horizon  # checks the horizons
                         or policy.config.action_horizon, **{k: v for k, v in cfg.sampling().items()
                                                            if k != "num_inference_steps"})
-    folder = (RunFolder(out, EVAL_FILES, "overwrite" if overwrite else "new", kind="evaluation")
+    folder = (RunFolder(out, EVAL_FILES, "overwrite" if overwrite else "new", kind="evaluation",
+                        earlier=earlier_evaluation)
               if out is not None else contextlib.nullcontext())
-    with folder:
+    with folder, StopRequest() as stop:
         if out is not None and shutil.disk_usage(folder.path).free < 10 * 2**20:
             raise OSError(f"only {shutil.disk_usage(folder.path).free / 2**20:.1f} MiB free at "
                           f"{folder.path}; the evaluation's files need more")
         policy.eval()
-        seeds = [cfg.start_seed + k for k in range(cfg.episodes)]
-        generator = torch.Generator(device=policy.device).manual_seed(cfg.seed)
         started = time.perf_counter()
+
+        def steps_done(n: int) -> None:  # after each plan: where a stop request acts
+            bar.update(n)
+            if stop.requested:
+                raise KeyboardInterrupt
+
         try:
             with progress_bar(total=cfg.episodes * cfg.max_steps, unit="step",
                               desc=f"{cfg.episodes} episodes", disable=not progress) as bar:
-                traces, frames = rollout(policy, seeds, cfg, set(seeds[: cfg.videos]), generator,
-                                         on_steps=bar.update)
+                episodes, frames = run_episodes(policy, cfg, on_steps=steps_done)
         except KeyboardInterrupt:
             raise EvaluationInterrupted("interrupted during the rollouts: nothing was written"
                                         ) from None
         pcfg = policy.config
-        metrics = {**metrics_from_traces(traces), **(record or {}),
+        metrics = {**metrics_from_episodes(episodes), **(record or {}),
                    "num_inference_steps": len(sampler.timesteps),
                    "sampler": cfg.sampler or pcfg.sampler,
                    "timestep_spacing": cfg.timestep_spacing or pcfg.timestep_spacing,
@@ -278,30 +343,63 @@ def evaluate(policy: DiffusionPolicy, cfg: EvalConfig | None = None, out: str | 
                    "seconds": time.perf_counter() - started, "config": dataclasses.asdict(cfg),
                    "threads": torch.get_num_threads(), "versions": library_versions()}
         if out is not None:
-            write_outputs(folder, metrics, frames)
+            write_outputs(folder, metrics, frames, stop)
     return metrics
 
 
-def write_outputs(folder: RunFolder, metrics: dict, frames: dict) -> None:
-    """metrics.json, then each recorded episode's mp4 and GIF, each atomically; an old
-    evaluation's videos (``--overwrite``) go first. On Ctrl-C, say what was written."""
-    written = []
+def write_outputs(folder: RunFolder, metrics: dict, frames: dict,
+                  stop: StopRequest | None = None) -> None:
+    """Each recorded episode's mp4 and GIF, then ``metrics.json``, the mark of a finished
+    evaluation: each atomically, each listed in the folder's manifest before it is written; a
+    previous evaluation's own files go first. Stopped (Ctrl-C, SIGTERM) or failed (a full disk)
+    midway, the new files are removed again, so that no part of an evaluation stays, and the
+    error says so in one line."""
+    videos = [(seed, kind) for seed in frames for kind in ("mp4", "gif")]
+    names = [f"episode_{seed}.{kind}" for seed, kind in videos] + ["metrics.json"]
+    replaced = folder.remove_old()  # --overwrite, or an unfinished evaluation's videos
+    folder.record(names)
+    before = (f"; the previous evaluation's {len(replaced)} files had been removed"
+              if "metrics.json" in replaced else "")
+    path = folder.path / names[0]
     try:
-        for old in folder.path.glob("episode_*.*"):
-            old.unlink()
-        atomic_write_json(folder.path / "metrics.json", metrics)
-        written.append("metrics.json")
-        for seed, episode_frames in frames.items():
-            write_mp4(episode_frames, folder.path / f"episode_{seed}.mp4", fps=10)
-            written.append(f"episode_{seed}.mp4")
-            write_gif(episode_frames[::2], folder.path / f"episode_{seed}.gif", fps=5)
-            written.append(f"episode_{seed}.gif")
+        for seed, kind in videos:
+            if stop is not None and stop.requested:
+                raise KeyboardInterrupt
+            path = folder.path / f"episode_{seed}.{kind}"
+            if kind == "mp4":
+                write_mp4(frames[seed], path, fps=10)
+            else:
+                write_gif(frames[seed][::2], path, fps=5)
+        if stop is not None and stop.requested:
+            raise KeyboardInterrupt
+        path = folder.path / "metrics.json"
+        atomic_write_json(path, metrics)
     except KeyboardInterrupt:
-        wanted = 1 + 2 * len(frames)
+        folder.remove(names)
         raise EvaluationInterrupted(
-            f"interrupted while writing: {folder.path} holds "
-            f"{', '.join(written) if written else 'nothing new'}; "
-            f"{wanted - len(written)} of the {wanted} files were not written") from None
+            f"interrupted while writing the evaluation's files: nothing was kept in "
+            f"{folder.path} (they are kept whole or not at all){before}") from None
+    except OSError as error:  # a full disk, or a video writer that stopped early
+        folder.remove(names)
+        reason = error.strerror or (str(error).splitlines() or [type(error).__name__])[0]
+        raise OSError(f"could not write {path} ({reason}); nothing was kept in "
+                      f"{folder.path}{before}") from None
+
+
+def earlier_evaluation(folder: RunFolder) -> list[str] | None:
+    """The files of an evaluation by a version before the folder's manifest: its metrics.json
+    names this project among its versions and holds its settings, whose first ``videos`` seeds
+    name its videos; None for any other metrics.json."""
+    try:
+        metrics = json.loads(folder.marker.read_text(encoding="utf-8"))
+        ours = "dp_tutorial" in metrics["versions"] and isinstance(metrics["episodes"], list)
+        first, videos = int(metrics["config"]["start_seed"]), int(metrics["config"]["videos"])
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        return None
+    if not ours or not 0 <= videos <= len(metrics["episodes"]):
+        return None
+    return [folder.marker.name, *(f"episode_{seed}.{kind}" for seed in range(first, first + videos)
+                                  for kind in ("mp4", "gif"))]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -339,25 +437,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _from_args(args: argparse.Namespace) -> tuple[EvalConfig, DiffusionPolicy]:
+    """The evaluation's settings and the policy, on its device, from the CLI's flags."""
+    cfg = EvalConfig(episodes=args.episodes, start_seed=args.start_seed,
+                     max_steps=args.max_steps, num_inference_steps=args.num_inference_steps,
+                     sampler=args.sampler, timestep_spacing=args.timestep_spacing,
+                     ddim_eta=args.ddim_eta, init_noise_scale=args.init_noise_scale,
+                     action_horizon=args.action_horizon, videos=args.videos, seed=args.seed)
+    device = pick_device(args.device)
+    if device.type == "cpu":
+        set_threads(args.threads)
+    policy = DiffusionPolicy.load(args.ckpt, use_ema=not args.raw).to(device)
+    if args.int8:
+        from dp_tutorial.cpu_speed import to_int8  # opt-in: CPU latency only
+
+        try:
+            policy = to_int8(policy)
+        except RuntimeError as err:  # this torch lacks the int8 kernels
+            raise ValueError(f"--int8: {err}; run without --int8") from None
+    return cfg, policy
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    printable_output()
     try:
-        cfg = EvalConfig(episodes=args.episodes, start_seed=args.start_seed,
-                         max_steps=args.max_steps, num_inference_steps=args.num_inference_steps,
-                         sampler=args.sampler, timestep_spacing=args.timestep_spacing,
-                         ddim_eta=args.ddim_eta, init_noise_scale=args.init_noise_scale,
-                         action_horizon=args.action_horizon, videos=args.videos, seed=args.seed)
-        device = pick_device(args.device)
-        if device.type == "cpu":
-            set_threads(args.threads)
-        policy = DiffusionPolicy.load(args.ckpt, use_ema=not args.raw).to(device)
-        if args.int8:
-            from dp_tutorial.cpu_speed import to_int8  # opt-in: CPU latency only
-
-            try:
-                policy = to_int8(policy)
-            except RuntimeError as err:  # this torch lacks the int8 kernels
-                raise ValueError(f"--int8: {err}; run without --int8") from None
+        with StopRequest() as stop:  # a SIGTERM while loading stops as Ctrl-C does
+            cfg, policy = _from_args(args)
+        if stop.requested:
+            raise KeyboardInterrupt
         metrics = evaluate(policy, cfg, out=args.out, progress=not args.no_progress,
                            overwrite=args.overwrite,
                            record={"checkpoint": str(Path(args.ckpt).resolve()), "int8": args.int8,
@@ -365,8 +473,8 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, CorruptFileError, FolderInUse) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    except EvaluationInterrupted as stop:
-        print(f"\n{stop}", file=sys.stderr)
+    except EvaluationInterrupted as stopped:
+        print(f"\n{stopped}", file=sys.stderr)
         return 130
     except KeyboardInterrupt:
         print("\ninterrupted before the rollouts: nothing was written", file=sys.stderr)

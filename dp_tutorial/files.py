@@ -100,10 +100,35 @@ class CorruptFileError(ValueError):
     """A file exists but cannot be read as what it should be; the message is one line."""
 
 
+def check_map_location(map_location) -> None:
+    """Raise a one-line ValueError unless ``map_location`` (a device name or torch.device) is a
+    device this machine has: torch would fail mid-load, as if the file were unreadable. Dicts
+    and functions (torch's other forms) are left to torch."""
+    if not isinstance(map_location, str | torch.device):
+        return
+    try:
+        device = torch.device(map_location)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"map_location={map_location!r}: expected a device such as 'cpu', "
+                         "'cuda' or 'cuda:1'") from None
+    mps = getattr(torch.backends, "mps", None)
+    count = {"cuda": torch.cuda.device_count() if torch.cuda.is_available() else 0,
+             "mps": int(mps is not None and mps.is_available())}.get(device.type)
+    if count == 0:
+        raise ValueError(f"map_location={map_location!r}: {device.type.upper()} is not available "
+                         "on this machine; load with map_location='cpu'")
+    if count is not None and (device.index or 0) >= count:
+        raise ValueError(f"map_location={map_location!r}: this machine has {count} "
+                         f"{device.type.upper()} device(s), {device.type}:0 to "
+                         f"{device.type}:{count - 1}")
+
+
 def _describe_unreadable(path: Path, error: Exception) -> str:
     """Why ``torch.load`` failed, in words: never torch's own advice to load unsafely."""
     if (size := path.stat().st_size) == 0:
         return "it is empty (0 bytes)"
+    if isinstance(error, MemoryError | torch.cuda.OutOfMemoryError):
+        return f"its {size:,} bytes do not fit in the memory left"
     with open(path, "rb") as f:
         head = f.read(8)
     if head.startswith(b"PK"):
@@ -117,7 +142,9 @@ def _describe_unreadable(path: Path, error: Exception) -> str:
         if isinstance(error, torch.serialization.pickle.UnpicklingError):
             return ("it holds Python objects that safe loading (weights_only=True) refuses to "
                     "run; it was not written by this project")
-        detail = str(error).splitlines()[0][:120] if str(error) else ""
+        # The first sentence of torch's words, without its C++ source location.
+        detail = re.sub(r"^\[enforce fail at [^\]]*\]\W*", "", str(error).strip())
+        detail = detail.splitlines()[0].split(". ")[0][:120] if detail else ""
         keep = detail and "weights_only" not in detail  # torch's advice to load unsafely: drop it
         return f"torch cannot read it ({type(error).__name__}{': ' + detail if keep else ''})"
     if head[:1] == b"\x80":  # a bare pickle (torch's legacy format or plain pickle)
@@ -136,7 +163,14 @@ def safe_torch_load(path: str | os.PathLike, map_location="cpu", what: str = "ch
         kind = "a folder, not a file" if path.is_dir() else "nothing there"
         raise FileNotFoundError(f"no {what} at {path} ({kind})")
     try:
+        check_map_location(map_location)
+    except ValueError as error:
+        raise ValueError(f"cannot load {what} {path}: {error}") from None
+    try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:  # every torch/zip/pickle failure: say what is wrong, in one line
-        reason = _describe_unreadable(path, error)
+        try:
+            reason = _describe_unreadable(path, error)
+        except OSError as unreadable:  # no permission, or it vanished: say that instead
+            reason = unreadable.strerror or str(unreadable)
         raise CorruptFileError(f"cannot read {what} {path}: {reason}") from None

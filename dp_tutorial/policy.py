@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
+import numbers
 import os
 from collections import deque
 from dataclasses import dataclass
@@ -34,6 +36,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler, FlowMatchEulerDiscreteScheduler
+from diffusers.utils.torch_utils import randn_tensor
 
 from dp_tutorial.files import atomic_torch_save, safe_torch_load
 from dp_tutorial.horizons import Horizons
@@ -50,6 +53,64 @@ SAMPLERS = {"epsilon": ("ddim", "ddpm"), "sample": ("ddim", "ddpm"), "flow": ("e
 OBJECTIVES = tuple(SAMPLERS)
 SPACINGS = ("leading", "trailing", "linspace")  # diffusers' ways to pick DDIM's K steps
 CHECKPOINT_FORMAT = 2  # of save(); read_checkpoint refuses any other
+
+# Each setting's type and inclusive range (a 4th item: the lengths a tuple may have). The highest
+# values are well above the paper's (image UNet down_dims (512, 1024, 2048), DP-T n_emb 256 and
+# 8 layers, T = 16, 100 steps), yet a corrupt or hostile config fails here, before any allocation
+# (down_dims of 10**6 would ask for 20 TB).
+POLICY_BOUNDS = {
+    "obs_horizon": (int, 1, 64), "action_horizon": (int, 1, 1024), "pred_horizon": (int, 1, 1024),
+    "action_dim": (int, 1, 64), "num_train_timesteps": (int, 1, 10_000),
+    "num_inference_steps": (int, 1, 10_000), "ddim_eta": (float, 0.0, 1.0),
+    "init_noise_scale": (float, 1e-3, 1e3), "past_action_loss": (bool, None, None),
+    "down_dims": (int, 1, 4096, range(1, 7)), "diffusion_step_embed_dim": (int, 4, 4096),
+    "kernel_size": (int, 1, 31), "n_groups": (int, 1, 256), "n_layer": (int, 1, 32),
+    "n_head": (int, 1, 64), "n_emb": (int, 4, 4096), "p_drop_attn": (float, 0.0, 1.0),
+    "p_drop_emb": (float, 0.0, 1.0), "causal_attn": (bool, None, None),
+    "memory_norm": (bool, None, None), "vision_backbone": (str, None, None),
+    "num_keypoints": (int, 1, 1024), "vision_stages": (int, 1, 4),
+    "vision_downsample": (int, 1, 16),
+    "crop_shape": (int, 1, 1024, range(2, 3)), "image_shape": (int, 1, 1024, range(3, 4)),
+}
+
+
+def check_settings(owner, bounds: dict, optional=()) -> list[str]:
+    """``name=value (expected ...)`` for each setting of ``owner`` that breaks ``bounds`` (see
+    POLICY_BOUNDS; None: unbounded; names in ``optional`` may be None). Settings that fit are
+    made plain Python (lists -> tuples, numpy numbers -> int/float) so they save as JSON."""
+    bad = []
+    for name, (kind, low, high, *lengths) in bounds.items():
+        value = getattr(owner, name)
+        if value is None and name in optional:
+            continue
+        if lengths and isinstance(value, list):
+            value = tuple(value)  # as JSON gives it back
+        items = value if lengths and isinstance(value, tuple) else (value,)
+        if (lengths and not (isinstance(value, tuple) and len(value) in lengths[0])) or \
+                not all(_fits(item, kind, low, high) for item in items):
+            shown = repr(value) if len(repr(value)) <= 60 else repr(value)[:57] + "..."
+            bad.append(f"{name}={shown} (expected {_expected(kind, low, high, *lengths)})")
+        elif kind in (int, float):
+            setattr(owner, name, tuple(map(kind, items)) if lengths else kind(value))
+    return bad
+
+
+def _expected(kind, low, high, lengths: range | None = None) -> str:
+    span = f" in [{low}, {high}]" if high is not None else f" >= {low}" if low is not None else ""
+    if lengths is None:
+        return {int: "an int", float: "a number", bool: "True or False", str: "a string"}[kind] \
+            + span
+    count = f"{lengths[0]}" if len(lengths) == 1 else f"{lengths[0]}-{lengths[-1]}"
+    return f"{count} {'ints' if kind is int else 'numbers'}{span}"
+
+
+def _fits(value, kind, low, high) -> bool:
+    if kind in (bool, str):
+        return isinstance(value, kind)
+    number = numbers.Integral if kind is int else numbers.Real  # an int is a fine float
+    return (isinstance(value, number) and not isinstance(value, bool)
+            and (isinstance(value, numbers.Integral) or math.isfinite(value))
+            and (low is None or value >= low) and (high is None or value <= high))
 
 
 @dataclass
@@ -95,39 +156,50 @@ class PolicyConfig:
     image_shape: tuple[int, int, int] = (3, 96, 96)  # (C, H, W) of env and dataset frames
 
     def __post_init__(self):
-        self.down_dims = tuple(int(d) for d in self.down_dims)
-        self.image_shape = tuple(int(s) for s in self.image_shape)
-        if self.crop_shape is not None:
-            self.crop_shape = tuple(int(s) for s in self.crop_shape)
         for name, choices in (("obs_type", OBS_TYPES), ("network", NETWORKS),
                               ("objective", OBJECTIVES), ("timestep_spacing", SPACINGS),
                               ("vision_pool", ("avg", "spatial_softmax"))):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name}={getattr(self, name)!r}; expected one of {choices}")
+        if bad := check_settings(self, POLICY_BOUNDS, optional=("crop_shape",)):
+            raise ValueError("; ".join(bad))
         self.sampler = self.sampler or SAMPLERS[self.objective][0]
         check_sampler(self.sampler, self.objective)
         self.horizons  # noqa: B018 - checks the three horizons
-        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
-            raise ValueError(f"num_inference_steps={self.num_inference_steps} must be in "
-                             f"[1, num_train_timesteps={self.num_train_timesteps}]")
-        if not (0.0 <= self.ddim_eta <= 1.0 and self.init_noise_scale > 0):
-            raise ValueError(f"ddim_eta={self.ddim_eta} (expected 0..1), init_noise_scale="
-                             f"{self.init_noise_scale} (expected > 0)")
-        if self.network == "transformer" and (self.n_emb < 1 or self.n_head < 1
-                                                or self.n_emb % self.n_head):
-            raise ValueError(f"transformer width n_emb={self.n_emb} must be a positive multiple "
-                             f"of n_head={self.n_head}")
-        if self.obs_type == "image" and not (
-                self.vision_stages in (1, 2, 3, 4) and self.vision_downsample >= 1
-                and (self.vision_stages == 4 or self.vision_pool == "spatial_softmax")):
-            raise ValueError(f"vision_stages={self.vision_stages} (expected 1-4; below 4 only "
-                             f"with vision_pool='spatial_softmax', got {self.vision_pool!r}), "
-                             f"vision_downsample={self.vision_downsample} (expected >= 1)")
-        halvings = len(self.down_dims) - 1
-        if self.network == "unet" and self.pred_horizon % 2**halvings:
-            raise ValueError(f"pred_horizon={self.pred_horizon} must be divisible by "
-                             f"2**{halvings}={2**halvings} for a UNet with down_dims="
-                             f"{self.down_dims} (each level but the last halves the sequence)")
+        unet, image, halvings = self.network == "unet", self.obs_type == "image", \
+            len(self.down_dims) - 1
+        (_, height, width), scale, crop = self.image_shape, self.vision_downsample, self.crop_shape
+        rules = [  # (holds, what is wrong): the settings that must fit each other
+            (self.num_inference_steps <= self.num_train_timesteps,
+             f"num_inference_steps={self.num_inference_steps} must be in [1, "
+             f"num_train_timesteps={self.num_train_timesteps}]"),
+            (unet or self.n_emb % self.n_head == 0 and self.n_emb % 2 == 0,
+             f"transformer width n_emb={self.n_emb} must be a positive multiple of n_head="
+             f"{self.n_head} (and even, for the sinusoidal step code)"),
+            (not unet or self.pred_horizon % 2**halvings == 0,
+             f"pred_horizon={self.pred_horizon} must be divisible by 2**{halvings}="
+             f"{2**halvings} for a UNet with down_dims={self.down_dims} (each level but the "
+             "last halves the sequence)"),
+            (not unet or all(d % self.n_groups == 0 for d in self.down_dims),
+             f"down_dims={self.down_dims} must be multiples of n_groups={self.n_groups} "
+             "(GroupNorm splits each level's channels into n_groups)"),
+            (not unet or self.kernel_size % 2,
+             f"kernel_size={self.kernel_size} must be odd (the convolutions keep the length)"),
+            (not unet or self.diffusion_step_embed_dim % 2 == 0,
+             f"diffusion_step_embed_dim={self.diffusion_step_embed_dim} must be even (half sin, "
+             "half cos)"),
+            (not image or self.vision_stages == 4 or self.vision_pool == "spatial_softmax",
+             f"vision_stages={self.vision_stages} below 4 needs vision_pool='spatial_softmax', "
+             f"got {self.vision_pool!r}"),
+            (not image or height % scale == width % scale == 0,
+             f"vision_downsample={scale} must divide image_shape={self.image_shape}'s height "
+             "and width"),
+            (not image or crop is None or crop[0] <= height // scale and crop[1] <= width // scale,
+             f"crop_shape={crop} must fit in the {height // scale}x{width // scale} frames the "
+             f"encoder sees (image_shape={self.image_shape}, vision_downsample={scale})"),
+        ]
+        if bad := [message for holds, message in rules if not holds]:
+            raise ValueError("; ".join(bad))
 
     @property
     def horizons(self) -> Horizons:
@@ -199,6 +271,22 @@ def build_noise_net(config: PolicyConfig, feature_dim: int) -> nn.Module:
     )
 
 
+MAX_PARAMETERS = 10**9  # 4 GB of float32 weights: 4x the paper's largest (its image UNet)
+
+
+def check_size(config: PolicyConfig, feature_dim: int) -> None:
+    """Raise unless the noise network of ``config`` has at most MAX_PARAMETERS, counted on the
+    meta device (no memory): each setting is bounded, but their product may still not fit."""
+    with torch.device("meta"):
+        size = sum(p.numel() for p in build_noise_net(config, feature_dim).parameters())
+    if size > MAX_PARAMETERS:
+        names = ("down_dims", "kernel_size", "diffusion_step_embed_dim") \
+            if config.network == "unet" else ("n_layer", "n_emb")
+        raise ValueError(f"these settings build a {config.network} of {size:,} parameters "
+                         f"({4 * size / 1e9:.0f} GB), more than the {MAX_PARAMETERS:,} allowed: "
+                         + ", ".join(f"{n}={getattr(config, n)}" for n in (*names, "obs_horizon")))
+
+
 def build_noise_scheduler(config: PolicyConfig):
     """The training noise schedule: flow's straight path, or DDPM's cosine schedule (the paper's
     ``squaredcos_cap_v2``; ``clip_sample`` bounds each ``x_0`` estimate to [-1, 1])."""
@@ -229,12 +317,24 @@ def _as_tensor(name: str, x, device: torch.device, keep_uint8: bool = False) -> 
     return x
 
 
-def _check_shape(name: str, x: torch.Tensor, expected: tuple[int, ...]) -> None:
-    """``expected`` has -1 for the batch; raise naming the bad shape and the expected one."""
+def _check_shape(name: str, x: torch.Tensor, expected: tuple[int, ...], added: int = 0) -> None:
+    """``expected`` has -1 for the batch; raise naming the bad shape and the expected one, both
+    without the first ``added`` dimensions (select_action's stacking: name what its caller
+    passed, one observation)."""
     same_rank = x.ndim == len(expected)
     if not same_rank or any(e not in (-1, s) for e, s in zip(expected, x.shape, strict=True)):
         want = "(" + ", ".join("B" if e == -1 else str(e) for e in expected) + ")"
-        raise ValueError(f"observation {name!r} has shape {tuple(x.shape)}; expected {want}")
+        if added:
+            want = f"{tuple(expected[added:])} for one observation"
+        raise ValueError(f"observation {name!r} has shape {tuple(x.shape)[added:]}; expected "
+                         f"{want}")
+
+
+def _batch_size(obs) -> int:
+    """How many observation histories a batch for ``predict_action`` holds."""
+    first = obs["obs"] if isinstance(obs, dict) and "obs" in obs else \
+        obs["agent_pos"] if isinstance(obs, dict) else obs
+    return len(first)
 
 
 def stack_observations(history) -> np.ndarray | dict[str, np.ndarray]:
@@ -256,6 +356,26 @@ def as_batch(history, copies: int = 1):
 # The policy.
 
 
+def checked_stats(stats, widths: dict[str, int]) -> dict[str, dict[str, np.ndarray]]:
+    """``normalize.check_stats`` (every quantity present, finite, of its width), naming an entry
+    that is no array of numbers (numpy's words would not), and min <= max in every dimension (a
+    swapped pair would mirror every normalized value)."""
+    for name, pair in stats.items() if isinstance(stats, dict) else ():
+        for key, value in pair.items() if isinstance(pair, dict) else ():
+            try:
+                np.asarray(value, np.float32)
+            except (TypeError, ValueError):
+                raise ValueError(f"statistics {name}[{key!r}]={value!r:.60} is not an array of "
+                                 "numbers") from None
+    checked = check_stats(stats, widths)
+    for name, pair in checked.items():
+        if (swapped := np.flatnonzero(pair["min"] > pair["max"])).size:
+            i = swapped[0]
+            raise ValueError(f"statistics {name}: min[{i}]={pair['min'][i]} > max[{i}]="
+                             f"{pair['max'][i]}; expected min <= max in every dimension")
+    return checked
+
+
 class DiffusionPolicy(nn.Module):
     """Observation encoder + noise network + noise schedule, with its normalization stats.
 
@@ -270,14 +390,16 @@ class DiffusionPolicy(nn.Module):
                  obs_encoder: nn.Module | None = None, noise_scheduler=None):
         super().__init__()
         self.config = config
-        self.stats = check_stats(stats, config.stat_widths)
+        self.stats = checked_stats(stats, config.stat_widths)
         if obs_encoder is None:
             obs_encoder, feature_dim = build_obs_encoder(config)
         elif noise_net is None:
             feature_dim = obs_encoder.out_dim + 2  # image features + agent (x, y)
         self.obs_encoder = obs_encoder
-        self.noise_pred_net = noise_net if noise_net is not None else \
-            build_noise_net(config, feature_dim)
+        if noise_net is None:
+            check_size(config, feature_dim)
+            noise_net = build_noise_net(config, feature_dim)
+        self.noise_pred_net = noise_net
         self.noise_scheduler = noise_scheduler or build_noise_scheduler(config)
         self.reset()
 
@@ -287,12 +409,13 @@ class DiffusionPolicy(nn.Module):
 
     # --- observations -> condition ------------------------------------------------------------
 
-    def normalize_obs(self, obs) -> dict[str, torch.Tensor]:
+    def normalize_obs(self, obs, one: bool = False) -> dict[str, torch.Tensor]:
         """Raw observations ``(B, To, ...)`` in env units -> normalized inputs; refuses missing
-        keys, wrong shapes and non-finite values, naming them.
+        keys, wrong shapes and non-finite values, naming them (with ``one``, ``obs`` is one
+        observation that select_action stacked into ``(1, To, ...)``: errors name its shape).
 
         Images are float in [0, 1] (as the env renders them) or uint8 in 0..255 (as stored)."""
-        cfg, device = self.config, self.device
+        cfg, device, added = self.config, self.device, 2 if one else 0
         if not isinstance(obs, dict):
             obs = {"obs": obs}
         needed = ("image", "agent_pos") if cfg.obs_type == "image" else ("obs",)
@@ -303,13 +426,13 @@ class DiffusionPolicy(nn.Module):
         if cfg.obs_type == "image":
             image = _as_tensor("image", obs["image"], device, keep_uint8=True)  # 0..255 too
             agent_pos = _as_tensor("agent_pos", obs["agent_pos"], device)
-            _check_shape("image", image, (-1, cfg.obs_horizon, *cfg.image_shape))
-            _check_shape("agent_pos", agent_pos, (-1, cfg.obs_horizon, 2))
+            _check_shape("image", image, (-1, cfg.obs_horizon, *cfg.image_shape), added)
+            _check_shape("agent_pos", agent_pos, (-1, cfg.obs_horizon, 2), added)
             if len(image) != len(agent_pos):
                 raise ValueError(f"{len(image)} image histories but {len(agent_pos)} agent_pos")
             return {"image": image, "agent_pos": normalize_data(agent_pos, self.stats["agent_pos"])}
         low_dim = _as_tensor("obs", obs["obs"], device)
-        _check_shape("obs", low_dim, (-1, cfg.obs_horizon, LOW_DIM_SIZES[cfg.obs_type]))
+        _check_shape("obs", low_dim, (-1, cfg.obs_horizon, LOW_DIM_SIZES[cfg.obs_type]), added)
         return {"obs": normalize_data(low_dim, self.stats["obs"])}
 
     def encode_obs(self, nobs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -409,7 +532,8 @@ class DiffusionPolicy(nn.Module):
 
     @torch.inference_mode()
     def predict_action(self, obs, num_inference_steps: int | None = None,
-                       sampler: str | None = None, generator: torch.Generator | None = None,
+                       sampler: str | None = None,
+                       generator: torch.Generator | list[torch.Generator] | None = None,
                        return_trajectory: bool = False, timestep_spacing: str | None = None,
                        ddim_eta: float | None = None,
                        init_noise_scale: float | None = None) -> dict[str, torch.Tensor]:
@@ -420,9 +544,14 @@ class DiffusionPolicy(nn.Module):
         "agent_pos": (B, To, 2)}`` for image policies. The sampling settings default to the
         config's. Returns ``action_pred (B, T, 2)`` and the executed chunk ``action (B, Ta, 2)``,
         both in env units; with ``return_trajectory`` also ``trajectory (K+1, B, T, 2)``, each
-        denoising step's (unnormalized) sample, for plotting.
+        denoising step's (unnormalized) sample, for plotting. ``generator``: one for the batch,
+        or one per row (diffusers' ``randn_tensor``), so that a row's plan does not depend on the
+        rows beside it.
         """
         cfg = self.config
+        if isinstance(generator, list) and len(generator) != _batch_size(obs):
+            raise ValueError(f"{len(generator)} generators for {_batch_size(obs)} observation "
+                             "histories; expected one per row, or a single generator")
         eta = cfg.ddim_eta if ddim_eta is None else ddim_eta
         scale = cfg.init_noise_scale if init_noise_scale is None else init_noise_scale
         if not (0.0 <= eta <= 1.0 and scale > 0):
@@ -431,7 +560,7 @@ class DiffusionPolicy(nn.Module):
         scheduler = self.make_sampler(num_inference_steps, sampler, timestep_spacing)
         global_cond = self.encode_obs(self.normalize_obs(obs))  # once per chunk: (B, To * D)
         shape = (global_cond.shape[0], cfg.pred_horizon, cfg.action_dim)
-        sample = torch.randn(shape, device=self.device, generator=generator) * scale
+        sample = randn_tensor(shape, generator=generator, device=self.device) * scale
         step_options = {"eta": eta} if isinstance(scheduler, DDIMScheduler) else {}
         trajectory = [sample]
         for t in scheduler.timesteps:
@@ -464,7 +593,7 @@ class DiffusionPolicy(nn.Module):
         was. ``sampling``: the sampling settings of :meth:`predict_action`.
         """
         obs = copy.deepcopy(obs)  # an env may reuse its observation buffers
-        self.normalize_obs(as_batch(stack_observations([obs] * self.config.obs_horizon)))
+        self.normalize_obs(as_batch(stack_observations([obs] * self.config.obs_horizon)), one=True)
         if not self._obs_history:
             self._obs_history.extend([obs] * self.config.obs_horizon)
         else:
@@ -502,7 +631,11 @@ class DiffusionPolicy(nn.Module):
         checkpoint = read_checkpoint(path, map_location)
         if expected is not None:
             check_compatible(checkpoint, expected)
-        policy = cls(PolicyConfig.from_dict(checkpoint["config"], str(path)), checkpoint["stats"])
+        config = PolicyConfig.from_dict(checkpoint["config"], str(path))
+        try:
+            policy = cls(config, checkpoint["stats"])
+        except ValueError as error:  # e.g. settings too large to build: name the file too
+            raise ValueError(f"{path}: {error}") from None
         weights = checkpoint.get("ema_model") if use_ema else None
         load_weights(policy, weights or checkpoint["model"], path)
         return policy.eval()
@@ -559,10 +692,28 @@ def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
                          "that wrote it")
     config = PolicyConfig.from_dict(checkpoint["config"], str(path))
     try:
-        check_stats(checkpoint["stats"], config.stat_widths)
+        checked_stats(checkpoint["stats"], config.stat_widths)
     except ValueError as error:
         raise ValueError(f"{path}: its statistics do not fit its settings ({error})") from None
+    for key in ("model", "ema_model"):  # a diverged or damaged run must not act (nor resume)
+        weights = checkpoint.get(key)
+        if weights is None and key == "ema_model":
+            continue
+        if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor)
+                                                    for v in weights.values()):
+            raise ValueError(f"{path}: its {key!r} is not a dict of tensors (a state_dict)")
+        if (bad := first_non_finite(weights)) is not None:
+            raise ValueError(f"{path}: its {'EMA' if key == 'ema_model' else 'raw'} weights "
+                             f"({key!r}) hold NaN or infinite values, first in {bad!r}; expected "
+                             "finite weights: use an earlier checkpoint")
     return checkpoint
+
+
+def first_non_finite(weights: dict) -> str | None:
+    """The name of the first floating-point tensor of ``weights`` holding a NaN or an infinity;
+    None when all are finite."""
+    return next((name for name, value in weights.items()
+                 if value.is_floating_point() and not torch.isfinite(value).all()), None)
 
 
 INFERENCE_ONLY = ("sampler", "num_inference_steps", "timestep_spacing", "ddim_eta",

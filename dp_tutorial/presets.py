@@ -9,12 +9,22 @@ and ``paper`` (the Colab's sizes) presets, with any field overridden.
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 
-from dp_tutorial.policy import OBS_TYPES, PolicyConfig
+from dp_tutorial.policy import OBS_TYPES, PolicyConfig, check_settings
 
 PRESETS = ("tiny", "cpu", "paper")
+# Each training setting's type and inclusive range, as POLICY_BOUNDS (None: unbounded); the
+# smallest lr and the largest betas and val_ratio stand for "> 0" and "< 1".
+TRAIN_BOUNDS = {
+    "epochs": (int, 1, None), "batch_size": (int, 1, None), "lr": (float, 1e-12, 10.0),
+    "weight_decay": (float, 0.0, 10.0), "betas": (float, 0.0, 0.9999999, range(2, 3)),
+    "warmup_steps": (int, 0, None), "ema_power": (float, 1e-3, 10.0),
+    "ema_max_decay": (float, 0.0, 1.0), "save_every": (int, 1, None), "seed": (int, 0, 2**32 - 1),
+    "num_workers": (int, 0, 1024), "max_episodes": (int, 1, None), "val_ratio": (float, 0.0, 0.99),
+    "threads": (int, 1, 4096), "cpu_speed": (bool, None, None), "eval_every": (int, 0, None),
+    "eval_episodes": (int, 1, None),
+}
 
 
 @dataclass
@@ -48,21 +58,13 @@ class TrainConfig:
     def __post_init__(self):
         if isinstance(self.policy, dict):
             self.policy = PolicyConfig.from_dict(self.policy)
-        self.betas = tuple(self.betas)
+        if not isinstance(self.policy, PolicyConfig):
+            raise ValueError(f"policy={self.policy!r}: expected a PolicyConfig or a dict of its "
+                             "settings")
         if self.policy.obs_type != self.obs_type:
             raise ValueError(f"obs_type={self.obs_type!r} but policy.obs_type="
                              f"{self.policy.obs_type!r}")
-        bad = [f"{name}={getattr(self, name)} (expected >= {low})" for name, low in
-               (("epochs", 1), ("batch_size", 1), ("save_every", 1), ("eval_episodes", 1),
-                ("seed", 0), ("num_workers", 0), ("warmup_steps", 0), ("eval_every", 0))
-               if getattr(self, name) < low]
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            bad.append(f"lr={self.lr} (expected a finite number > 0)")
-        if not 0.0 <= self.val_ratio < 1.0:
-            bad.append(f"val_ratio={self.val_ratio} (expected 0 <= val_ratio < 1)")
-        if self.threads is not None and self.threads < 1:
-            bad.append(f"threads={self.threads} (expected >= 1)")
-        if bad:
+        if bad := check_settings(self, TRAIN_BOUNDS, optional=("max_episodes", "threads")):
             raise ValueError("; ".join(bad))
 
     def to_dict(self) -> dict:

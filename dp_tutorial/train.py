@@ -31,7 +31,7 @@ from diffusers.training_utils import EMAModel
 
 from dp_tutorial import runs
 from dp_tutorial.dataset import PushTImageDataset, PushTStateDataset, make_dataloader
-from dp_tutorial.distributed import Processes, start_processes
+from dp_tutorial.distributed import Processes, is_main_process, start_processes
 from dp_tutorial.files import CorruptFileError, atomic_write_json
 from dp_tutorial.machine import set_threads
 from dp_tutorial.policy import (
@@ -418,7 +418,15 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """A new run's config from its preset and flags; with ``--resume``, the run's own config
     from its checkpoint with every given flag applied (``train`` then refuses those that may
-    not change)."""
+    not change). The evaluation flags are checked against what the rollouts accept, naming
+    the flag: a bad value must not cost the first epoch."""
+    if args.eval_every is not None and args.eval_every < 0:
+        raise ValueError(f"--eval-every {args.eval_every}: expected 0 (never) or a number of "
+                         "epochs between rollouts")
+    if args.eval_episodes is not None:
+        from dp_tutorial.evaluate import check_selection_episodes  # brings the env: when asked
+
+        check_selection_episodes(args.eval_episodes)
     policy = {k: v for k, v in (("network", args.net), ("objective", args.objective),
                                 ("past_action_loss", False if args.loss_from_current else None),
                                 ("obs_type", args.obs)) if v is not None}
@@ -434,7 +442,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    main_process = int(os.environ.get("RANK", "0")) == 0
+    runs.printable_output()
+    main_process = is_main_process()
     say = print if main_process else (lambda *args, **kwargs: None)
     try:
         cfg = config_from_args(args)

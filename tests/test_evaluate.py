@@ -292,3 +292,69 @@ def test_a_corrupt_checkpoint_is_one_line_before_any_episode(tmp_path, capsys, c
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "last.pt" in err and "weights_only=False" not in err
     assert not (tmp_path / "eval").exists()
+
+
+# ---------------------------------------------------------------- any number of episodes
+
+
+def test_batched_episodes_give_the_same_results(policy, monkeypatch):
+    """At most MAX_BATCH environments at once, each episode with its own noise: batches of 2
+    act as one batch of 5, up to the network's float rounding at another batch size."""
+    import dp_tutorial.evaluate as ev
+
+    cfg = EvalConfig(episodes=5, max_steps=24, videos=0, seed=3)
+    whole = evaluate(policy, cfg, progress=False)
+    sizes, real = [], ev.rollout
+
+    def spied(policy, seeds, *args, **kwargs):
+        sizes.append(len(seeds))
+        return real(policy, seeds, *args, **kwargs)
+
+    monkeypatch.setattr(ev, "rollout", spied)
+    monkeypatch.setattr(ev, "MAX_BATCH", 2)
+    batched = evaluate(policy, cfg, progress=False)
+    assert sizes == [2, 2, 1]  # never more environments than that at once
+    exact = ("seed", "success", "steps", "steps_to_demo_coverage")
+    assert [{k: e[k] for k in exact} for e in batched["episodes"]] == \
+        [{k: e[k] for k in exact} for e in whole["episodes"]]
+    for key in ("max_reward", "jitter", "chunk_jump"):
+        assert [e[key] for e in batched["episodes"]] == pytest.approx(
+            [e[key] for e in whole["episodes"]], rel=1e-4, abs=1e-6)
+    # An episode's noise is its own: alone, it acts as it did beside the others.
+    alone = evaluate(policy, EvalConfig(episodes=1, start_seed=100003, max_steps=24, videos=0,
+                                        seed=3), progress=False)["episodes"][0]
+    assert alone["seed"] == 100003
+    assert alone["jitter"] == pytest.approx(whole["episodes"][3]["jitter"], rel=1e-4)
+
+
+def test_a_seed_range_past_the_environments_is_one_line(policy, tmp_path, capsys):
+    with pytest.raises(ValueError, match=r"episodes=10000000000: the seeds 100000\.\."
+                                         r"10000099999 must lie in 0\.\.4294967295"):
+        EvalConfig(episodes=10**10)
+    assert EvalConfig(episodes=2, start_seed=2**32 - 2).episodes == 2  # the last two seeds
+    path = policy.save(tmp_path / "policy.pt")
+    assert main(["--ckpt", str(path), "--out", str(tmp_path / "e"), "--episodes",
+                 "10000000000", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "episodes=10000000000" in err and err.count("\n") == 1
+    assert not (tmp_path / "e").exists()
+
+
+def test_quick_success_runs_in_batches_on_the_selection_seeds(policy, monkeypatch):
+    import dp_tutorial.evaluate as ev
+
+    seen, real = [], ev.rollout
+
+    def spied(policy, seeds, *args, **kwargs):
+        seen.append(seeds)
+        return real(policy, seeds, *args, **kwargs)
+
+    monkeypatch.setattr(ev, "rollout", spied)
+    monkeypatch.setattr(ev, "MAX_BATCH", 2)
+    policy.train()
+    result = ev.quick_success(policy, episodes=3, max_steps=8)
+    assert policy.training  # its mode is given back
+    policy.eval()
+    assert seen == [[10000, 10001], [10002]]
+    assert set(result) == {"success_rate", "mean_max_reward"}
+    assert result == ev.quick_success(policy, episodes=3, max_steps=8)  # seeded: it repeats

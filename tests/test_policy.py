@@ -318,7 +318,7 @@ def test_half_given_randomness_and_undivisible_horizons_are_refused(keypoint_pol
 @pytest.mark.parametrize(("bad", "message"), [
     (np.full(20, np.nan), "holds NaN or infinite values"),
     (np.full(20, np.inf), "holds NaN or infinite values"),
-    (np.zeros(19), r"shape \(1, 2, 19\); expected \(B, 2, 20\)"),
+    (np.zeros(19), r"shape \(19,\); expected \(20,\) for one observation"),  # as passed
     ("twenty numbers", "not an array of numbers"),
     ({"image": np.zeros((3, 96, 96))}, r"need keys \['obs'\]"),
 ])

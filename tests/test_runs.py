@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import torch
 
+from dp_tutorial import runs as runs_mod
+from dp_tutorial import train as train_mod
 from dp_tutorial.evaluate import EvalConfig, evaluate, write_outputs
 from dp_tutorial.files import temp_path_for
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
@@ -67,12 +69,21 @@ def test_one_owner_at_a_time_and_the_lock_goes_with_the_owner(tmp_path):
         pass
 
 
-def test_a_folder_that_never_got_a_checkpoint_holds_no_run(synthetic_data, tmp_path, capsys):
+def test_a_folder_that_never_got_a_checkpoint_holds_no_run(synthetic_data, tmp_path, capsys,
+                                                           monkeypatch):
     out = tmp_path / "r"
-    out.mkdir()
-    (out / "config.json").write_text('{"a run killed": "before its first checkpoint"}')
     args = ["--preset", "tiny", "--out", str(out), "--epochs", "1", "--no-progress",
             "--data", str(synthetic_data)]
+    # A run stopped before its first checkpoint: its config.json and log.jsonl, listed as its own.
+    # (The old premise, a config.json of unknown origin, is now refused: see the foreign tests.)
+    def stopped_at_once(self, progress):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod.Trainer, "fit", stopped_at_once)
+    assert main([*args, "--epochs", "3"]) == 130
+    monkeypatch.undo()
+    assert json.loads((out / "config.json").read_text())["epochs"] == 3
+    assert not (out / "last.pt").exists()
     assert main([*args, "--resume"]) == 1
     assert "--resume: no checkpoint" in capsys.readouterr().err  # and not "pass --resume"
     assert main(args) == 0  # a new run, without --overwrite
@@ -215,10 +226,11 @@ def test_ctrl_c_while_writing_an_evaluation_says_what_was_written(tmp_path, monk
     with RunFolder(tmp_path / "eval", ev.EVAL_FILES, kind="evaluation") as folder, \
             pytest.raises(ev.EvaluationInterrupted) as caught:
         write_outputs(folder, {"success_rate": 0.5}, {100000: _frames()})
+    # Adapted: metrics.json now comes last, and a stopped write keeps no part of an evaluation
+    # (it used to keep metrics.json and the mp4, a folder a rerun then refused as finished).
     message = str(caught.value)
-    assert "metrics.json, episode_100000.mp4" in message and "1 of the 3 files" in message
-    assert sorted(p.name for p in (tmp_path / "eval").iterdir()) == ["episode_100000.mp4",
-                                                                    "metrics.json"]
+    assert "while writing the evaluation's files: nothing was kept" in message
+    assert sorted(p.name for p in (tmp_path / "eval").iterdir()) == [RunFolder.MANIFEST]
 
 
 def test_a_video_writer_that_stops_early_leaves_no_video(tmp_path, monkeypatch):
@@ -253,3 +265,289 @@ def test_a_cli_evaluation_interrupted_during_rollouts_writes_nothing(tmp_path, m
     assert ev.main(["--ckpt", str(path), "--out", str(tmp_path / "eval"), "--no-progress"]) == 130
     assert "during the rollouts: nothing was written" in capsys.readouterr().err
     assert not (tmp_path / "eval" / "metrics.json").exists()
+
+
+# ---------------------------------------------------------------- whose files: the manifest
+
+
+@pytest.fixture
+def policy_file(tmp_path, keypoint_policy) -> Path:
+    return keypoint_policy.save(tmp_path / "policy.pt")
+
+
+def eval_cli(ckpt: Path, out: Path, *flags: str) -> list[str]:
+    return ["--ckpt", str(ckpt), "--out", str(out), "--episodes", "1", "--max-steps", "8",
+            "--no-progress", *flags]
+
+
+def no_rollouts(monkeypatch):
+    """Fail the test if an episode runs: a refusal must come before any work."""
+    import dp_tutorial.evaluate as ev
+
+    def refused(*args, **kwargs):
+        raise AssertionError("an episode ran before the folder was checked")
+
+    monkeypatch.setattr(ev, "rollout", refused)
+
+
+def listed(folder: Path) -> list[str]:
+    return json.loads((folder / RunFolder.MANIFEST).read_text())["files"]
+
+
+def test_user_files_survive_an_evaluation_and_its_overwrite(policy_file, tmp_path):
+    import dp_tutorial.evaluate as ev
+
+    out = tmp_path / "eval"
+    (out / "episode_frames.d").mkdir(parents=True)
+    yours = {out / "episode_notes.txt": "my notes", out / "episode_ranking.csv": "seed,rank\n",
+             out / "episode_frames.d" / "0001.png": "a frame"}
+    for path, text in yours.items():
+        path.write_text(text)
+    assert ev.main(eval_cli(policy_file, out, "--videos", "1")) == 0
+    assert ev.main(eval_cli(policy_file, out, "--videos", "0", "--overwrite")) == 0
+    assert all(path.read_text() == text for path, text in yours.items())
+    assert not (out / "episode_100000.mp4").exists()  # its own old video did go
+    assert listed(out) == ["metrics.json"]
+
+
+def test_a_foreign_file_with_an_evaluations_name_is_refused_by_name(policy_file, tmp_path,
+                                                                     monkeypatch, capsys):
+    import dp_tutorial.evaluate as ev
+
+    no_rollouts(monkeypatch)
+    out = tmp_path / "eval"
+    out.mkdir()
+    video = out / "episode_100000.mp4"
+    video.write_bytes(b"my own video")
+    for flags in ([], ["--overwrite"]):
+        assert ev.main(eval_cli(policy_file, out, *flags)) == 1
+        err = capsys.readouterr().err
+        assert f"{video} was not written by a dp_tutorial evaluation; move it" in err
+        assert err.count("\n") == 1
+    video.unlink()
+    (out / "metrics.json").write_text('{"mine": true}')  # not an evaluation's
+    assert ev.main(eval_cli(policy_file, out, "--overwrite")) == 1
+    assert "metrics.json was not written by a dp_tutorial evaluation" in capsys.readouterr().err
+    assert (out / "metrics.json").read_text() == '{"mine": true}'
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json"]
+
+
+@pytest.mark.parametrize("name", ["config.json", "log.jsonl", "loss_curve.png"])
+def test_a_foreign_run_file_in_a_fresh_out_is_refused_before_training(
+        synthetic_data, tmp_path, monkeypatch, capsys, name):
+    def no_training(*args, **kwargs):
+        raise AssertionError("training started before the folder was checked")
+
+    monkeypatch.setattr(train_mod, "Trainer", no_training)
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / name).write_bytes(b"the user's own")
+    for flags in ([], ["--overwrite"]):
+        assert main(["--preset", "tiny", "--out", str(out), "--data", str(synthetic_data),
+                     "--no-progress", *flags]) == 1
+        err = capsys.readouterr().err
+        assert f"{out / name} was not written by a dp_tutorial run; move it or choose another " \
+               "--out" in err and err.count("\n") == 1
+    assert (out / name).read_bytes() == b"the user's own"
+    assert sorted(p.name for p in out.iterdir()) == [name]
+
+
+def test_a_foreign_model_file_is_not_touched(synthetic_data, tmp_path, capsys):
+    out = tmp_path / "r"
+    out.mkdir()
+    theirs = out / "last.pt"
+    torch.save({"weights": torch.ones(3)}, theirs)  # a checkpoint, but not one of ours
+    before = theirs.read_bytes()
+    args = ["--preset", "tiny", "--out", str(out), "--data", str(synthetic_data),
+            "--epochs", "1", "--no-progress"]
+    assert main([*args, "--overwrite"]) == 1
+    assert f"{theirs} was not written by a dp_tutorial run" in capsys.readouterr().err
+    assert main([*args, "--resume"]) == 1  # its own reason: not a checkpoint of ours
+    assert capsys.readouterr().err.count("\n") == 1
+    assert theirs.read_bytes() == before
+    # A model of theirs under another name stays beside a run and its overwrite.
+    theirs.rename(out / "their_model.pt")
+    assert main(args) == 0 and main([*args, "--overwrite"]) == 0
+    assert (out / "their_model.pt").read_bytes() == before
+    assert listed(out) == sorted(RUN_FILES)
+
+
+def test_a_run_folder_of_an_earlier_version_still_resumes_and_overwrites(synthetic_data,
+                                                                         tmp_path):
+    out = tmp_path / "r"
+    args = ["--preset", "tiny", "--out", str(out), "--data", str(synthetic_data),
+            "--no-progress"]
+    assert main([*args, "--epochs", "1"]) == 0
+    (out / RunFolder.MANIFEST).unlink()  # as a version before the manifest left it
+    assert main([*args, "--epochs", "2", "--resume"]) == 0  # its checkpoint is clearly ours
+    assert listed(out) == sorted(RUN_FILES)
+    (out / RunFolder.MANIFEST).unlink()
+    with RunFolder(out, RUN_FILES, "overwrite") as folder:  # what --overwrite does first
+        assert sorted(folder.remove_old()) == sorted(RUN_FILES)
+    assert sorted(p.name for p in out.iterdir()) == [RunFolder.MANIFEST]
+
+
+def test_an_evaluation_folder_of_an_earlier_version_is_overwritten(policy_file, tmp_path):
+    import dp_tutorial.evaluate as ev
+
+    out = tmp_path / "eval"
+    assert ev.main(eval_cli(policy_file, out, "--videos", "1")) == 0
+    (out / RunFolder.MANIFEST).unlink()  # as a version before the manifest left it
+    (out / "episode_best.gif").write_bytes(b"theirs")  # no seed of that evaluation's
+    assert ev.main(eval_cli(policy_file, out, "--videos", "1")) == 1  # finished: refused
+    assert ev.main(eval_cli(policy_file, out, "--overwrite")) == 1  # not its video
+    (out / "episode_best.gif").unlink()
+    assert ev.main(eval_cli(policy_file, out, "--videos", "0", "--overwrite")) == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted([RunFolder.MANIFEST, "metrics.json"])
+
+
+def test_a_manifest_that_is_not_ours_is_refused(tmp_path):
+    manifest = tmp_path / RunFolder.MANIFEST
+    for text in ('{"files": ["last.pt"]}', "not json", '{"written_by": "dp_tutorial", '
+                 '"files": ["../last.pt"]}'):
+        manifest.write_text(text)
+        with pytest.raises(FileExistsError, match=f"{manifest} is not the list of files"):
+            RunFolder(tmp_path, RUN_FILES, "overwrite").__enter__()
+    manifest.unlink()
+    with RunFolder(tmp_path, RUN_FILES, "overwrite"):  # each refusal released the lock
+        pass
+
+
+# ---------------------------------------------------------------- an evaluation's files, whole
+
+
+def test_metrics_json_is_written_last_and_a_half_finished_folder_is_finished(
+        policy_file, tmp_path, monkeypatch):
+    import dp_tutorial.evaluate as ev
+
+    out = tmp_path / "eval"
+    real_gif = ev.write_gif
+
+    def gif_before_metrics(frames, path, fps):
+        assert not (out / "metrics.json").exists()  # the completion mark comes last
+        return real_gif(frames, path, fps)
+
+    monkeypatch.setattr(ev, "write_gif", gif_before_metrics)
+    assert ev.main(eval_cli(policy_file, out, "--videos", "1")) == 0
+    # As a kill -9 just before metrics.json leaves it: its videos, listed, and no metrics.json.
+    (out / "metrics.json").unlink()
+    (out / "episode_100000.gif").write_bytes(b"half")
+    (out / "notes.txt").write_text("mine")
+    assert ev.main(eval_cli(policy_file, out, "--videos", "1")) == 0  # no --overwrite needed
+    assert json.loads((out / "metrics.json").read_text())["episodes"][0]["seed"] == 100000
+    assert (out / "episode_100000.gif").read_bytes()[:3] == b"GIF"
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+# ---------------------------------------------------------------- signals and full disks
+
+
+def test_sigterm_during_the_rollouts_is_one_line_and_exit_130(policy_file, tmp_path,
+                                                              monkeypatch, capsys):
+    import dp_tutorial.evaluate as ev
+    from dp_tutorial.env import PushTEnv
+
+    real_step, steps = PushTEnv.step, []
+
+    def terminated_at_the_third_step(self, action):
+        steps.append(1)
+        if len(steps) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_step(self, action)
+
+    monkeypatch.setattr(PushTEnv, "step", terminated_at_the_third_step)
+    out = tmp_path / "eval"
+    assert ev.main(["--ckpt", str(policy_file), "--out", str(out), "--episodes", "2",
+                    "--max-steps", "200", "--no-progress"]) == 130
+    err = capsys.readouterr().err.strip()
+    assert err == "interrupted during the rollouts: nothing was written"
+    assert len(steps) <= 16  # stopped at the end of the first plan, not after 400 steps
+    assert not out.exists() or not any(out.iterdir())
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is put back
+
+
+def test_sigterm_while_writing_keeps_no_part_of_the_evaluation(policy_file, tmp_path,
+                                                               monkeypatch, capsys):
+    import dp_tutorial.evaluate as ev
+
+    real_mp4 = ev.write_mp4
+
+    def terminated_while_writing(frames, path, fps):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real_mp4(frames, path, fps)
+
+    monkeypatch.setattr(ev, "write_mp4", terminated_while_writing)
+    out = tmp_path / "eval"
+    assert ev.main(eval_cli(policy_file, out, "--videos", "1")) == 130
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("interrupted while writing the evaluation's files: nothing was kept")
+    assert err.count("\n") == 0
+    assert sorted(p.name for p in out.iterdir()) == [RunFolder.MANIFEST]
+
+
+def test_a_full_disk_while_writing_a_video_is_one_line(policy_file, tmp_path, monkeypatch,
+                                                       capsys):
+    import errno
+
+    import dp_tutorial.evaluate as ev
+
+    def full_disk(frames, path, fps):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(ev, "write_gif", full_disk)
+    out = tmp_path / "eval"
+    assert ev.main(eval_cli(policy_file, out, "--videos", "1")) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert f"could not write {out / 'episode_100000.gif'} (No space left on device)" in err
+    assert sorted(p.name for p in out.iterdir()) == [RunFolder.MANIFEST]  # not the mp4 either
+    # A disk too full for the manifest itself: named too.
+    import dp_tutorial.runs as runs_mod
+
+    monkeypatch.setattr(runs_mod, "atomic_write_text", lambda path, text: full_disk(0, path, 0))
+    (out / RunFolder.MANIFEST).unlink()
+    assert ev.main(eval_cli(policy_file, out, "--videos", "1")) == 1
+    err = capsys.readouterr().err
+    assert err == f"error: could not write {out / RunFolder.MANIFEST} (No space left on device)\n"
+    assert list(out.iterdir()) == []
+
+
+# ---------------------------------------------------------------- flags checked at start
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (["--eval-every", "1", "--eval-episodes", "10000000000"],
+     "--eval-episodes 10000000000: expected 1 to 4294957296"),
+    (["--eval-episodes", "0"], "--eval-episodes 0: expected 1 to"),
+    (["--eval-every", "-1"], "--eval-every -1: expected 0 (never)"),
+])
+def test_bad_eval_flags_are_refused_before_any_training(synthetic_data, tmp_path, monkeypatch,
+                                                        capsys, flags, message):
+    def no_training(*args, **kwargs):
+        raise AssertionError("training started before the flags were checked")
+
+    monkeypatch.setattr(train_mod, "train", no_training)
+    out = tmp_path / "r"
+    started = time.perf_counter()
+    assert main(["--preset", "tiny", "--out", str(out), "--data", str(synthetic_data),
+                 "--no-progress", *flags]) == 1
+    assert time.perf_counter() - started < 10
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not out.exists()  # no last.pt, no folder at all
+
+
+def test_a_folder_name_the_console_cannot_encode_is_printed_escaped(monkeypatch):
+    """A --out of bytes that are no UTF-8 (or any name on an ASCII console) must not fail the
+    run's first or last line."""
+    import io
+
+    for name in ("stdout", "stderr"):
+        monkeypatch.setattr(sys, name, io.TextIOWrapper(io.BytesIO(), encoding="ascii"))
+    runs_mod.printable_output()
+    print("training /tmp/bad\udcffout")
+    print("done: runs/caf\u00e9", file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    assert sys.stdout.buffer.getvalue() == b"training /tmp/bad\\udcffout\n"
+    assert sys.stderr.buffer.getvalue() == b"done: runs/caf\\xe9\n"
