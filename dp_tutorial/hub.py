@@ -25,7 +25,13 @@ from dp_tutorial.files import (
     remove_own_temps,
 )
 from dp_tutorial.normalize import check_stats
-from dp_tutorial.policy import CHECKPOINT_FORMAT, DiffusionPolicy, PolicyConfig, load_weights
+from dp_tutorial.policy import (
+    CHECKPOINT_FORMAT,
+    DiffusionPolicy,
+    PolicyConfig,
+    first_non_finite,
+    load_weights,
+)
 
 CONFIG_NAME, WEIGHTS_NAME, CARD_NAME = "config.json", "model.safetensors", "README.md"
 FORMAT_KEY = "dp_tutorial_format"  # in config.json and in model.safetensors' metadata
@@ -42,16 +48,6 @@ OBJECTIVE_WORDS = {"epsilon": "predicts the noise (the paper's objective)",
 def _sha256(path: Path) -> str:
     with open(path, "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
-
-
-def _first_non_finite(weights: dict, order=None) -> str | None:
-    """The name of the first floating-point tensor (in ``order``'s key order, else the dict's)
-    holding a NaN or an infinity; None when all are finite."""
-    for name in order or weights:
-        value = weights[name]
-        if value.is_floating_point() and not torch.isfinite(value).all():
-            return name
-    return None
 
 
 def _check_replaceable(folder: Path, name: str) -> None:
@@ -293,7 +289,7 @@ def save_pretrained(policy: DiffusionPolicy, folder: str | os.PathLike, *,
     text = model_card(policy, score=score, train_command=train_command,
                       eval_command=eval_command, data=data, repo_id=repo_id) if card else None
     state = policy.state_dict()
-    if (bad := _first_non_finite(state)) is not None:
+    if (bad := first_non_finite(state)) is not None:
         raise ValueError(f"weight {bad!r} holds NaN or infinite values: refusing to save a "
                          "policy that cannot act (did training diverge?)")
     weights = {k: v.detach().contiguous().cpu() for k, v in state.items()}
@@ -347,7 +343,7 @@ def from_pretrained(name_or_folder: str | os.PathLike, *, revision: str | None =
                          f"({error})") from None
     policy = policy_class(config, meta["stats"])
     load_weights(policy, weights, weights_path)
-    if (bad := _first_non_finite(weights, order=policy.state_dict())) is not None:
+    if (bad := first_non_finite({k: weights[k] for k in policy.state_dict()})) is not None:
         raise ValueError(f"{weights_path}: tensor {bad!r} holds NaN or infinite values "
                          "(training diverged, or the file was altered); refusing a policy "
                          "that cannot act")

@@ -711,9 +711,11 @@ def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
 
 def first_non_finite(weights: dict) -> str | None:
     """The name of the first floating-point tensor of ``weights`` holding a NaN or an infinity;
-    None when all are finite."""
+    None when all are finite. The transformer's attention masks are skipped: they are added to
+    the attention scores, -inf where attention is barred, by design."""
     return next((name for name, value in weights.items()
-                 if value.is_floating_point() and not torch.isfinite(value).all()), None)
+                 if value.is_floating_point() and not name.endswith("mask")
+                 and not torch.isfinite(value).all()), None)
 
 
 INFERENCE_ONLY = ("sampler", "num_inference_steps", "timestep_spacing", "ddim_eta",

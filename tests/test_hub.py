@@ -60,6 +60,20 @@ def test_round_trip_writes_the_three_files_and_records_the_weights_checksum(keyp
     assert same_weights(keypoint_policy, again) and not again.training
 
 
+def test_a_transformer_with_its_infinite_attention_masks_saves_and_loads(tmp_path):
+    """Its masks hold -inf by design (they are added to the attention scores); its weights are
+    still checked."""
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(PolicyConfig(obs_type="keypoints", network="transformer", n_layer=1,
+                                          n_head=2, n_emb=16, num_inference_steps=4),
+                             low_dim_stats(20)).eval()
+    assert any(torch.isinf(v).any() for k, v in policy.state_dict().items() if "mask" in k)
+    folder = policy.save_pretrained(tmp_path / "hub")
+    assert same_weights(DiffusionPolicy.from_pretrained(folder), policy)
+    path = policy.save(tmp_path / "last.pt")
+    assert same_weights(DiffusionPolicy.load(path, use_ema=False), policy)
+
+
 def test_a_save_killed_before_its_config_leaves_a_pair_that_is_refused(tmp_path, monkeypatch):
     folder = tiny_policy(0).save_pretrained(tmp_path / "hub")
 
