@@ -290,7 +290,8 @@ def test_the_hub_keywords_reach_snapshot_download(keypoint_policy, saved, monkey
 
 def http_error(kind, status: int, message: str):
     """A huggingface_hub HTTP error as the library raises it for a response of ``status``."""
-    return kind(message, response=SimpleNamespace(status_code=status, headers={}, request=None))
+    response = SimpleNamespace(status_code=status, headers={}, request=None, json=lambda: {})
+    return kind(message, response=response)
 
 
 @pytest.mark.parametrize(("error", "expected"), [
