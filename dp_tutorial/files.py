@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import fnmatch
+import hashlib
 import json
 import os
 import re
@@ -94,6 +95,15 @@ def remove_own_temps(folder: str | os.PathLike, targets: Iterable[str]) -> list[
     for path in removed:
         path.unlink(missing_ok=True)
     return removed
+
+
+def sha256_of(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 class CorruptFileError(ValueError):

@@ -9,7 +9,6 @@ the three entry points, then the model card.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import tempfile
@@ -22,13 +21,15 @@ from dp_tutorial.files import (
     atomic_path,
     atomic_write_json,
     atomic_write_text,
+    check_map_location,
     remove_own_temps,
+    sha256_of,
 )
-from dp_tutorial.normalize import check_stats
 from dp_tutorial.policy import (
     CHECKPOINT_FORMAT,
     DiffusionPolicy,
     PolicyConfig,
+    checked_stats,
     first_non_finite,
     load_weights,
 )
@@ -43,11 +44,6 @@ OBS_WORDS = {"state": "the agent's (x, y) and the block's (x, y, angle): 5 numbe
 OBJECTIVE_WORDS = {"epsilon": "predicts the noise (the paper's objective)",
                    "sample": "predicts the clean action sequence",
                    "flow": "flow matching: predicts the velocity from noise to actions"}
-
-
-def _sha256(path: Path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _check_replaceable(folder: Path, name: str) -> None:
@@ -81,28 +77,6 @@ def _is_own_file(path: Path) -> bool:
             return CARD_MARK in f.read(4096)
     except Exception:  # unreadable, not JSON, not safetensors: not ours either way
         return False
-
-
-def _device(map_location) -> torch.device:
-    """``map_location`` as a device this machine has, else a one-line error."""
-    try:
-        device = torch.device(map_location)
-    except (RuntimeError, TypeError):
-        raise ValueError(f"map_location={map_location!r}: expected a device such as 'cpu', "
-                         "'cuda' or 'cuda:1'") from None
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            why = "this torch build has no CUDA" if torch.version.cuda is None else \
-                "no CUDA device is visible"
-            raise ValueError(f"map_location={map_location!r}, but CUDA is not available on this "
-                             f"machine ({why}); use map_location='cpu'")
-        if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ValueError(f"map_location={map_location!r}, but this machine has "
-                             f"{torch.cuda.device_count()} CUDA device(s)")
-    elif device.type == "mps" and not torch.backends.mps.is_available():
-        raise ValueError(f"map_location={map_location!r}, but MPS is not available on this "
-                         "machine; use map_location='cpu'")
-    return device
 
 
 def _check_repo_id(repo_id) -> None:
@@ -297,7 +271,7 @@ def save_pretrained(policy: DiffusionPolicy, folder: str | os.PathLike, *,
     with atomic_path(folder / WEIGHTS_NAME) as tmp:
         save_file(weights, str(tmp), metadata={"format": "pt",
                                                FORMAT_KEY: str(CHECKPOINT_FORMAT)})
-        digest = _sha256(tmp)
+        digest = sha256_of(tmp)
     if text is not None:
         atomic_write_text(folder / CARD_NAME, text)
     elif _is_own_file(folder / CARD_NAME):  # an earlier save's card describes other weights
@@ -323,21 +297,22 @@ def from_pretrained(name_or_folder: str | os.PathLike, *, revision: str | None =
     (its sha256), fit the config's network and be finite. Each failure is one line naming
     the file.
     """
-    device = _device(map_location)
+    check_map_location(map_location)  # before any download
+    device = torch.device(map_location)
     folder, source = _pretrained_folder(
         name_or_folder, revision=revision, cache_dir=cache_dir, token=token,
         local_files_only=local_files_only, force_download=force_download)
     config_path, weights_path = folder / CONFIG_NAME, folder / WEIGHTS_NAME
     meta = _read_pretrained_config(config_path, source)
     weights = _read_safetensors(weights_path, source)
-    if _sha256(weights_path) != meta["weights_sha256"]:
+    if sha256_of(weights_path) != meta["weights_sha256"]:
         raise CorruptFileError(
             f"{weights_path} is not the weights file {config_path} was saved with (their "
             "sha256 differ): a save was interrupted, files of two saves were mixed or one "
             "was damaged; save the policy again")
     config = PolicyConfig.from_dict(meta["config"], str(config_path))
     try:
-        check_stats(meta["stats"], config.stat_widths)
+        checked_stats(meta["stats"], config.stat_widths)
     except (TypeError, ValueError) as error:
         raise ValueError(f"{config_path}: its statistics do not fit its settings "
                          f"({error})") from None

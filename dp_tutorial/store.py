@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import glob
-import hashlib
 import os
 import sys
 import zipfile
@@ -26,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from dp_tutorial.files import atomic_path
+from dp_tutorial.files import atomic_path, sha256_of
 
 STORE_NAME = "pusht_cchi_v7_replay.zarr"
 ZIP_NAME = f"{STORE_NAME}.zip"
@@ -63,15 +62,6 @@ def _first_line(error: BaseException) -> str:
 
 
 # ---------------------------------------------------------------- getting the data
-
-
-def sha256_of(path: str | os.PathLike) -> str:
-    """Hex sha256 of a file, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def gdown_download(file_id: str, destination: Path) -> None:

@@ -14,7 +14,7 @@ from safetensors.torch import load_file, save_file
 from tiny_policies import TINY, low_dim_stats
 
 import dp_tutorial.hub as hub
-from dp_tutorial.files import CorruptFileError, temp_path_for
+from dp_tutorial.files import CorruptFileError, sha256_of, temp_path_for
 from dp_tutorial.policy import DiffusionPolicy, PolicyConfig
 
 FILES = ["README.md", "config.json", "model.safetensors"]
@@ -211,7 +211,7 @@ def test_non_finite_weights_are_refused_naming_the_first(saved):
         weights[name].view(-1)[0] = float("nan")
     save_file(weights, str(path), metadata={"format": "pt", "dp_tutorial_format": "2"})
     meta = json.loads((saved / "config.json").read_text())
-    meta["weights_sha256"] = hub._sha256(path)
+    meta["weights_sha256"] = sha256_of(path)
     (saved / "config.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError) as error:
         DiffusionPolicy.from_pretrained(saved)
